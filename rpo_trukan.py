@@ -1,0 +1,678 @@
+"""TruKAN-RPO: Robust Policy Optimization with truncated-power-basis KAN actor and critic.
+
+One self-contained file (CleanRL style): config -> network -> RPO core -> training loop -> CLI.
+Only env, logging, checkpoint and plot helpers come from common.py. `rpo_kan.py` and
+`rpo_sinekan.py` are copies that differ only in the network section and its flags.
+
+    python rpo_trukan.py --learnable-knots --task run
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import common
+
+# =============================================================================================
+# Config
+# =============================================================================================
+
+# The paper's per-task settings (stand / walk / run); any other task uses walk's.
+TASK_DEFAULTS = {
+    "stand": {"zeta": 0.001, "ent_coef": 3e-3, "learning_rate": 2e-5},
+    "walk": {"zeta": 0.1, "ent_coef": 2e-3, "learning_rate": 1e-3},
+    "run": {"zeta": 0.2, "ent_coef": 2e-3, "learning_rate": 1e-3},
+}
+
+
+def _flag(default, help_text: str, **kwargs):
+    return dataclasses.field(default=default, metadata={"help": help_text, **kwargs})
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    task: str = _flag("stand", "stand, walk, run (MuJoCo Playground humanoids) or any playground "
+                               "DM Control Suite name, e.g. CartpoleSwingup")
+    seed: int = _flag(0, "random seed")
+    total_steps: int = _flag(32_000_000, "environment steps to train for")
+    num_envs: int = _flag(4096, "parallel training envs")
+    num_eval_envs: int = _flag(128, "eval envs (one deterministic episode each)")
+    eval_every: int = _flag(1_000_000, "env steps between evaluations, logs and checkpoints")
+    unroll_length: int = _flag(16, "env steps per env per collected batch")
+    num_minibatches: int = _flag(32, "minibatches per collected batch")
+    accumulate: int = _flag(8, "minibatches whose gradients are averaged into one AdamW step")
+    update_epochs: int = _flag(4, "passes over each collected batch")
+    gamma: float = _flag(0.97, "discount")
+    gae_lambda: float = _flag(0.95, "GAE lambda")
+    clip_eps: float = _flag(0.2, "PPO ratio clip and value clip")
+    vf_coef: float = _flag(0.5, "value loss weight")
+    ent_coef: float | None = _flag(None, "entropy bonus (task default 3e-3/2e-3/2e-3)")
+    zeta: float | None = _flag(None, "RPO perturbation z ~ U(-zeta, zeta) (task default "
+                                     "0.001/0.1/0.2)")
+    perturb: str = _flag("rollout", "rollout: the paper's Algorithm 1, actions sampled from "
+                                    "N(mu+z, sigma) in the rollout, loss on the unperturbed "
+                                    "N(mu, sigma); update: original RPO/CleanRL, unperturbed "
+                                    "rollout, fresh z added to mu in every loss evaluation",
+                         choices=("rollout", "update"))
+    learning_rate: float | None = _flag(None, "AdamW learning rate (task default 2e-5/1e-3/1e-3)")
+    adam_b1: float = _flag(0.9, "AdamW beta1")
+    adam_b2: float = _flag(0.99, "AdamW beta2")
+    adam_eps: float = _flag(1e-8, "AdamW epsilon")
+    weight_decay: float = _flag(1e-4, "decoupled weight decay (on weight tensors, ndim >= 2)")
+    max_grad_norm: float = _flag(0.5, "global gradient-norm clip (0 disables)")
+    min_std: float = _flag(1e-3, "policy std = softplus(raw) + min_std")
+    episode_length: int = _flag(common.EPISODE_LENGTH, "time limit (truncation, bootstrapped)")
+    impl: str = _flag("jax", "MJX implementation: jax (pure MJX, the paper's) or warp "
+                             "(needs warp-lang and a GPU)", choices=("jax", "warp"))
+    run_dir: str | None = _flag(None, "output directory (default runs/<model>-<task>-s<seed>-<time>)")
+    policy_params: int = _flag(50_000, "target policy parameter count for the automatic width")
+    value_params: int = _flag(38_000, "target value parameter count for the automatic width")
+    hidden: int | None = _flag(None, "hidden width (default: chosen to fit the two targets)")
+    # --- network flags (TruKAN) --------------------------------------------------------------
+    order: int = _flag(3, "polynomial degree k of the truncated power basis")
+    num_knots: int = _flag(5, "number of knots K per edge")
+    knot_low: float = _flag(-1.0, "lower end of the knot range")
+    knot_high: float = _flag(1.0, "upper end of the knot range")
+    learnable_knots: bool = _flag(False, "train the knots (kept strictly increasing inside the "
+                                         "range by a cumulative-softmax reparameterisation)")
+    knots: str = _flag("shared", "shared: one knot sequence per input for all outputs; "
+                                 "per-output: one per (input, output) edge",
+                       choices=("shared", "per-output"))
+    slow_lr_scale: float = _flag(0.1, "learning-rate multiplier for the knots")
+    layer_norm: bool = _flag(True, "LayerNorm before every TruKAN layer (keeps powers bounded)")
+
+    def resolved(self) -> "Config":
+        """Fill the per-task defaults that were left unset."""
+        defaults = TASK_DEFAULTS.get(self.task, TASK_DEFAULTS["walk"])
+        filled = {k: v for k, v in defaults.items() if getattr(self, k) is None}
+        return dataclasses.replace(self, **filled)
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.unroll_length
+
+    @property
+    def iterations_per_chunk(self) -> int:
+        return max(1, round(self.eval_every / self.batch_size))
+
+    @property
+    def num_chunks(self) -> int:
+        return max(1, math.ceil(self.total_steps / (self.iterations_per_chunk * self.batch_size)))
+
+
+def validate(cfg: Config) -> None:
+    """Raise ValueError with one clear sentence for a configuration that cannot run."""
+    common.resolve_task(cfg.task)
+    for name in ("total_steps", "num_envs", "num_eval_envs", "eval_every", "unroll_length",
+                 "num_minibatches", "accumulate", "update_epochs", "episode_length"):
+        if getattr(cfg, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
+    if cfg.batch_size % cfg.num_minibatches:
+        raise ValueError(f"num_envs x unroll_length = {cfg.batch_size} is not divisible into "
+                         f"{cfg.num_minibatches} minibatches")
+    if cfg.num_minibatches % cfg.accumulate:
+        raise ValueError(f"--num-minibatches {cfg.num_minibatches} is not a multiple of "
+                         f"--accumulate {cfg.accumulate}")
+    if cfg.hidden is not None and cfg.hidden <= 0:
+        raise ValueError(f"--hidden must be positive, got {cfg.hidden}")
+    validate_network(cfg)
+
+
+# =============================================================================================
+# Network: TruKAN (truncated power basis KAN)
+# =============================================================================================
+
+def model_name(cfg: Config) -> str:
+    return f"TruKAN-{'Learnable' if cfg.learnable_knots else 'Fixed'}"
+
+
+def param_lr_scale(name: str, cfg: Config) -> float:
+    """Learning-rate multiplier for the parameter leaf `name`: the knots train slower."""
+    return cfg.slow_lr_scale if name == "knot_logits" else 1.0
+
+
+def validate_network(cfg: Config) -> None:
+    if cfg.order < 1 or cfg.num_knots < 1:
+        raise ValueError(f"--order and --num-knots must be >= 1, got {cfg.order}, {cfg.num_knots}")
+    if not cfg.knot_low < cfg.knot_high:
+        raise ValueError(f"--knot-low {cfg.knot_low} must be below --knot-high {cfg.knot_high}")
+
+
+def fixed_knots(cfg: Config) -> jax.Array:
+    """The K interior points of linspace(lo, hi, K + 2): no knot sits on a range end."""
+    return jnp.linspace(cfg.knot_low, cfg.knot_high, cfg.num_knots + 2)[1:-1]
+
+
+def knots_from_logits(logits: jax.Array, cfg: Config) -> jax.Array:
+    """(..., K+1) logits -> (..., K) knots, strictly increasing inside (lo, hi).
+
+    The K+1 softmax weights are positive gaps summing to 1, so the first K partial sums lie
+    strictly inside (0, 1) in increasing order; equal logits give exactly fixed_knots.
+    """
+    gaps = jax.nn.softmax(logits, axis=-1)
+    return cfg.knot_low + (cfg.knot_high - cfg.knot_low) * jnp.cumsum(gaps, axis=-1)[..., :-1]
+
+
+def trukan_basis(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
+    """x (B, I), knots (I, K) or (I, O, K) -> basis (B, I, k+1+K) or (B, I, O, k+1+K).
+
+    Terms x^0..x^k followed by the truncated powers relu(x - t_j)^k.
+    """
+    if knots.ndim == 3:
+        x = x[:, :, None]  # per-output knots: one basis per (input, output) edge
+    powers = x[..., None] ** jnp.arange(order + 1)
+    truncated = jax.nn.relu(x[..., None] - knots) ** order
+    powers = jnp.broadcast_to(powers, truncated.shape[:-1] + powers.shape[-1:])
+    return jnp.concatenate([powers, truncated], axis=-1)
+
+
+def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
+    mean = x.mean(-1, keepdims=True)
+    var = ((x - mean) ** 2).mean(-1, keepdims=True)
+    return (x - mean) * jax.lax.rsqrt(var + 1e-5) * scale + bias
+
+
+def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config) -> dict:
+    """Coefficients ~ N(0, 1e-2^2) and zero bias, as the TruKAN reference code."""
+    num_basis = cfg.order + 1 + cfg.num_knots
+    layer = {
+        "coef": 1e-2 * jax.random.normal(key, (fan_in, fan_out, num_basis)),
+        "bias": jnp.zeros(fan_out),
+    }
+    if cfg.layer_norm:
+        layer["ln_scale"] = jnp.ones(fan_in)
+        layer["ln_bias"] = jnp.zeros(fan_in)
+    if cfg.learnable_knots:
+        edges = (fan_in,) if cfg.knots == "shared" else (fan_in, fan_out)
+        layer["knot_logits"] = jnp.zeros(edges + (cfg.num_knots + 1,))
+    return layer
+
+
+def layer_knots(layer: dict, cfg: Config) -> jax.Array:
+    fan_in, fan_out, _ = layer["coef"].shape
+    if cfg.learnable_knots:
+        return knots_from_logits(layer["knot_logits"], cfg)
+    edges = (fan_in,) if cfg.knots == "shared" else (fan_in, fan_out)
+    return jnp.broadcast_to(fixed_knots(cfg), edges + (cfg.num_knots,))
+
+
+def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
+    """y_o = sum_i phi_io(x_i) + b_o, one contraction over (input, basis)."""
+    if cfg.layer_norm:
+        x = layer_norm(x, layer["ln_scale"], layer["ln_bias"])
+    basis = trukan_basis(x, layer_knots(layer, cfg), cfg.order)
+    if basis.ndim == 3:
+        return jnp.einsum("bif,iof->bo", basis, layer["coef"]) + layer["bias"]
+    return jnp.einsum("biof,iof->bo", basis, layer["coef"]) + layer["bias"]
+
+
+def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
+    sizes = [in_size, hidden, hidden, out_size]
+    keys = jax.random.split(key, 3)
+    return {f"layer{i}": init_layer(keys[i], sizes[i], sizes[i + 1], cfg) for i in range(3)}
+
+
+def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
+    """x (..., in) -> (..., out) through the three layers."""
+    lead = x.shape[:-1]
+    h = x.reshape(-1, x.shape[-1])
+    for i in range(3):
+        h = apply_layer(params[f"layer{i}"], h, cfg)
+    return h.reshape(lead + h.shape[-1:])
+
+
+# =============================================================================================
+# RPO core (identical in rpo_trukan.py, rpo_kan.py, rpo_sinekan.py)
+# =============================================================================================
+
+
+def count_params(tree: Any) -> int:
+    return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(tree))
+
+
+def network_sizes(obs_size: int, action_size: int, hidden: int, cfg: Config) -> tuple[int, int]:
+    """(policy, value) parameter counts at this hidden width, from the real init's shapes."""
+    key = jax.random.PRNGKey(0)
+    actor = jax.eval_shape(lambda: init_network(key, obs_size, 2 * action_size, hidden, cfg))
+    critic = jax.eval_shape(lambda: init_network(key, obs_size, 1, hidden, cfg))
+    return count_params(actor), count_params(critic)
+
+
+def choose_hidden(obs_size: int, action_size: int, cfg: Config) -> int:
+    """The width whose policy and value counts are nearest (summed relative error) the targets.
+
+    Every count is a quadratic in the width (edges between hidden layers grow as h^2), so
+    three real inits fix it and the search over widths costs nothing.
+    """
+    samples = np.array([network_sizes(obs_size, action_size, h, cfg) for h in (1, 2, 3)], float)
+    fits = [np.polyfit([1, 2, 3], samples[:, j], 2) for j in range(2)]
+    widths = np.arange(2, 1025)
+    error = (np.abs(np.polyval(fits[0], widths) / cfg.policy_params - 1)
+             + np.abs(np.polyval(fits[1], widths) / cfg.value_params - 1))
+    return int(widths[np.argmin(error)])
+
+
+class ObsStats(NamedTuple):
+    """Running mean and variance of observations (Welford / Chan's parallel merge)."""
+    count: jax.Array
+    mean: jax.Array
+    m2: jax.Array
+
+
+def init_obs_stats(obs_size: int) -> ObsStats:
+    return ObsStats(jnp.zeros(()), jnp.zeros(obs_size), jnp.zeros(obs_size))
+
+
+def update_obs_stats(stats: ObsStats, obs: jax.Array) -> ObsStats:
+    obs = obs.reshape(-1, obs.shape[-1])
+    n = obs.shape[0]
+    batch_mean = obs.mean(0)
+    batch_m2 = ((obs - batch_mean) ** 2).sum(0)
+    count = stats.count + n
+    delta = batch_mean - stats.mean
+    mean = stats.mean + delta * n / count
+    m2 = stats.m2 + batch_m2 + delta ** 2 * stats.count * n / count
+    return ObsStats(count, mean, m2)
+
+
+def normalize_obs(stats: ObsStats, obs: jax.Array) -> jax.Array:
+    var = jnp.where(stats.count > 1, stats.m2 / jnp.maximum(stats.count, 1), 1.0)
+    return jnp.clip((obs - stats.mean) * jax.lax.rsqrt(var + 1e-8), -10.0, 10.0)
+
+
+def policy_mean_std(actor: dict, obs: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
+    # softplus rather than exp: the KAN output is a polynomial of its input, and exp of it
+    # can overflow where softplus only grows linearly.
+    mean, raw_std = jnp.split(apply_network(actor, obs, cfg), 2, axis=-1)
+    return mean, jax.nn.softplus(raw_std) + cfg.min_std
+
+
+def value_fn(critic: dict, obs: jax.Array, cfg: Config) -> jax.Array:
+    return apply_network(critic, obs, cfg)[..., 0]
+
+
+def gaussian_log_prob(x: jax.Array, mean: jax.Array, std: jax.Array) -> jax.Array:
+    z = (x - mean) / std
+    return (-0.5 * z ** 2 - jnp.log(std) - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
+
+
+def gaussian_entropy(std: jax.Array) -> jax.Array:
+    return (0.5 + 0.5 * jnp.log(2 * jnp.pi) + jnp.log(std)).sum(-1)
+
+
+def rpo_noise(key: jax.Array, shape: tuple, zeta: float) -> jax.Array:
+    """The RPO perturbation z ~ U(-zeta, zeta), elementwise."""
+    return jax.random.uniform(key, shape, minval=-zeta, maxval=zeta)
+
+
+def gae_advantages(rewards, values, next_values, terminated, done, gamma, lam):
+    """Generalised advantage estimates over a (T, N) rollout; returns (advantages, returns).
+
+    next_values[t] is V of the observation that step t reached (before any auto-reset):
+    it is bootstrapped at a time-limit truncation and cut at a termination, and the
+    recursion stops at every episode end (done = terminated or truncated).
+    """
+    not_terminated = 1.0 - terminated.astype(values.dtype)
+    not_done = 1.0 - done.astype(values.dtype)
+    deltas = rewards + gamma * not_terminated * next_values - values
+
+    def backward(next_advantage, step):
+        delta, keep = step
+        advantage = delta + gamma * lam * keep * next_advantage
+        return advantage, advantage
+
+    _, advantages = jax.lax.scan(backward, jnp.zeros_like(values[0]), (deltas, not_done),
+                                 reverse=True)
+    return advantages, advantages + values
+
+
+def clipped_policy_loss(logp, logp_old, advantages, clip_eps):
+    """PPO clipped surrogate; returns (loss, approx_kl, clip_fraction)."""
+    # A policy std near its floor can move logp by hundreds in one step; exp would then
+    # overflow to inf and NaN every parameter through the global-norm clip.
+    log_ratio = jnp.clip(logp - logp_old, -20.0, 20.0)
+    ratio = jnp.exp(log_ratio)
+    surrogate = jnp.minimum(ratio * advantages,
+                            jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps) * advantages)
+    approx_kl = ((ratio - 1) - log_ratio).mean()
+    clip_fraction = (jnp.abs(ratio - 1) > clip_eps).mean()
+    return -surrogate.mean(), approx_kl, clip_fraction
+
+
+def clipped_value_loss(values, values_old, returns, clip_eps):
+    """0.5 E[max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2)]."""
+    clipped = values_old + jnp.clip(values - values_old, -clip_eps, clip_eps)
+    return 0.5 * jnp.maximum((values - returns) ** 2, (clipped - returns) ** 2).mean()
+
+
+class Batch(NamedTuple):
+    obs: jax.Array  # (..., obs) normalised with the rollout's statistics
+    action: jax.Array  # (..., act) raw sample, before clipping to the action range
+    logp_old: jax.Array  # log-prob of action under the rollout's unperturbed N(mu, sigma)
+    value_old: jax.Array
+    advantage: jax.Array
+    ret: jax.Array
+
+
+def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config):
+    """Clipped surrogate + clipped value loss - entropy bonus on one minibatch."""
+    mean, std = policy_mean_std(params["actor"], batch.obs, cfg)
+    if cfg.perturb == "update":
+        mean = mean + rpo_noise(key, mean.shape, cfg.zeta)
+    logp = gaussian_log_prob(batch.action, mean, std)
+    advantage = (batch.advantage - batch.advantage.mean()) / (batch.advantage.std() + 1e-8)
+    pg_loss, approx_kl, clip_fraction = clipped_policy_loss(logp, batch.logp_old, advantage,
+                                                            cfg.clip_eps)
+    value = value_fn(params["critic"], batch.obs, cfg)
+    v_loss = clipped_value_loss(value, batch.value_old, batch.ret, cfg.clip_eps)
+    entropy = gaussian_entropy(std).mean()
+    loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
+    metrics = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy,
+               "approx_kl": approx_kl, "clip_fraction": clip_fraction}
+    return loss, metrics
+
+
+class AdamState(NamedTuple):
+    count: jax.Array
+    mu: Any
+    nu: Any
+
+
+def adamw_init(params: Any) -> AdamState:
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
+    return AdamState(jnp.zeros((), jnp.int32), zeros, zeros)
+
+
+def adamw_update(grads, state: AdamState, params, learning_rates, decay_mask, cfg: Config):
+    """One AdamW step with a per-leaf learning rate and decay mask (trees like params).
+
+    Adam is elementwise, so leaves with their own learning rate behave exactly as a
+    separate AdamW optimiser for that parameter group.
+    """
+    count = state.count + 1
+    mu = jax.tree_util.tree_map(lambda m, g: cfg.adam_b1 * m + (1 - cfg.adam_b1) * g,
+                                state.mu, grads)
+    nu = jax.tree_util.tree_map(lambda v, g: cfg.adam_b2 * v + (1 - cfg.adam_b2) * g * g,
+                                state.nu, grads)
+    mu_correction = 1 - cfg.adam_b1 ** count
+    nu_correction = 1 - cfg.adam_b2 ** count
+
+    def step(p, m, v, lr, decay):
+        update = (m / mu_correction) / (jnp.sqrt(v / nu_correction) + cfg.adam_eps)
+        return p - lr * (update + decay * cfg.weight_decay * p)
+
+    params = jax.tree_util.tree_map(step, params, mu, nu, learning_rates, decay_mask)
+    return params, AdamState(count, mu, nu)
+
+
+def param_groups(params: dict, cfg: Config) -> tuple[Any, Any]:
+    """Per-leaf learning rates (scaled by param_lr_scale) and weight-decay mask (ndim >= 2)."""
+    def learning_rate(path, _):
+        return cfg.learning_rate * param_lr_scale(path[-1].key, cfg)
+
+    learning_rates = jax.tree_util.tree_map_with_path(learning_rate, params)
+    decay_mask = jax.tree_util.tree_map(lambda p: float(p.ndim >= 2), params)
+    return learning_rates, decay_mask
+
+
+def clip_by_global_norm(grads: Any, max_norm: float) -> tuple[Any, jax.Array]:
+    norm = jnp.sqrt(sum(jnp.sum(g ** 2) for g in jax.tree_util.tree_leaves(grads)))
+    if max_norm <= 0:
+        return grads, norm
+    scale = jnp.minimum(1.0, max_norm / (norm + 1e-6))
+    return jax.tree_util.tree_map(lambda g: g * scale, grads), norm
+
+
+# =============================================================================================
+# Training loop
+# =============================================================================================
+
+
+class RunnerState(NamedTuple):
+    params: dict  # {"actor": ..., "critic": ...}
+    opt_state: AdamState
+    obs_stats: ObsStats
+    env_state: common.EnvState
+    obs: jax.Array  # (N, obs) raw observation to act on next
+    key: jax.Array
+
+
+class Transition(NamedTuple):
+    obs: jax.Array  # raw
+    action: jax.Array
+    logp: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    done: jax.Array
+    final_obs: jax.Array  # raw, the observation the step reached before auto-reset
+    episode_return: jax.Array
+    episode_length: jax.Array
+
+
+class Trainer(NamedTuple):
+    cfg: Config
+    env: common.VecEnv
+    hidden: int
+    init: Callable[[jax.Array], RunnerState]
+    train_chunk: Callable[[RunnerState], tuple[RunnerState, dict]]  # jitted
+    evaluate: Callable[[RunnerState, jax.Array], dict]  # jitted
+
+
+def make_train(cfg: Config) -> Trainer:
+    """Wire the core into scans: train_chunk runs iterations_per_chunk x (rollout, GAE, update)."""
+    cfg = cfg.resolved()
+    env = common.make_env(cfg.task, cfg.num_envs, cfg.impl, cfg.episode_length)
+    eval_env = common.make_env(cfg.task, cfg.num_eval_envs, cfg.impl, cfg.episode_length)
+    hidden = cfg.hidden or choose_hidden(env.obs_size, env.action_size, cfg)
+    updates_per_epoch = cfg.num_minibatches // cfg.accumulate
+    minibatch_size = cfg.batch_size // cfg.num_minibatches
+
+    def init(key: jax.Array) -> RunnerState:
+        key, actor_key, critic_key, env_key = jax.random.split(key, 4)
+        params = {
+            "actor": init_network(actor_key, env.obs_size, 2 * env.action_size, hidden, cfg),
+            "critic": init_network(critic_key, env.obs_size, 1, hidden, cfg),
+        }
+        env_state, obs = env.reset(env_key, stagger=True)
+        return RunnerState(params, adamw_init(params), init_obs_stats(env.obs_size),
+                           env_state, obs, key)
+
+    def env_step(runner: RunnerState, key: jax.Array):
+        obs = normalize_obs(runner.obs_stats, runner.obs)
+        mean, std = policy_mean_std(runner.params["actor"], obs, cfg)
+        noise_key, sample_key = jax.random.split(key)
+        shift = rpo_noise(noise_key, mean.shape, cfg.zeta) if cfg.perturb == "rollout" else 0.0
+        action = mean + shift + std * jax.random.normal(sample_key, mean.shape)
+        env_state, out = env.step(runner.env_state, jnp.clip(action, -1.0, 1.0))
+        transition = Transition(
+            obs=runner.obs, action=action, logp=gaussian_log_prob(action, mean, std),
+            value=value_fn(runner.params["critic"], obs, cfg), reward=out.reward,
+            terminated=out.terminated, done=out.terminated | out.truncated,
+            final_obs=out.final_obs, episode_return=out.episode_return,
+            episode_length=out.episode_length)
+        return runner._replace(env_state=env_state, obs=out.obs), transition
+
+    def minibatch_update(carry, minibatches):
+        params, opt_state = carry
+        batches, keys = minibatches  # (accumulate, minibatch, ...), (accumulate, 2)
+
+        def accumulate(grad_sum, minibatch):
+            batch, key = minibatch
+            grads, metrics = jax.grad(rpo_loss, has_aux=True)(params, batch, key, cfg)
+            return jax.tree_util.tree_map(jnp.add, grad_sum, grads), metrics
+
+        zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
+        grad_sum, metrics = jax.lax.scan(accumulate, zeros, (batches, keys))
+        grads = jax.tree_util.tree_map(lambda g: g / cfg.accumulate, grad_sum)
+        grads, grad_norm = clip_by_global_norm(grads, cfg.max_grad_norm)
+        learning_rates, decay_mask = param_groups(params, cfg)
+        params, opt_state = adamw_update(grads, opt_state, params, learning_rates, decay_mask, cfg)
+        metrics = jax.tree_util.tree_map(jnp.mean, metrics)
+        return (params, opt_state), {**metrics, "grad_norm": grad_norm}
+
+    def update_epoch(carry, key):
+        batch, params, opt_state = carry
+        perm_key, loss_key = jax.random.split(key)
+        perm = jax.random.permutation(perm_key, cfg.batch_size)
+        shape = (updates_per_epoch, cfg.accumulate, minibatch_size)
+        shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape(shape + x.shape[1:]), batch)
+        keys = jax.random.split(loss_key, updates_per_epoch * cfg.accumulate).reshape(shape[:2] + (-1,))
+        (params, opt_state), metrics = jax.lax.scan(minibatch_update, (params, opt_state),
+                                                    (shuffled, keys))
+        return (batch, params, opt_state), metrics
+
+    def train_iteration(runner: RunnerState, _):
+        key, rollout_key, epoch_key = jax.random.split(runner.key, 3)
+        runner, traj = jax.lax.scan(env_step, runner,
+                                    jax.random.split(rollout_key, cfg.unroll_length))
+        stats = runner.obs_stats  # the rollout's statistics, so logp_old stays exact
+        obs = normalize_obs(stats, traj.obs)
+        next_values = value_fn(runner.params["critic"], normalize_obs(stats, traj.final_obs), cfg)
+        advantages, returns = gae_advantages(traj.reward, traj.value, next_values,
+                                             traj.terminated, traj.done, cfg.gamma,
+                                             cfg.gae_lambda)
+        batch = Batch(obs, traj.action, traj.logp, traj.value, advantages, returns)
+        batch = jax.tree_util.tree_map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
+        (_, params, opt_state), metrics = jax.lax.scan(
+            update_epoch, (batch, runner.params, runner.opt_state),
+            jax.random.split(epoch_key, cfg.update_epochs))
+        finished = traj.episode_length > 0
+        metrics = jax.tree_util.tree_map(jnp.mean, metrics)
+        metrics.update(
+            explained_variance=1 - jnp.var(returns - traj.value) / (jnp.var(returns) + 1e-8),
+            episodes=finished.sum(),
+            episode_return_sum=jnp.where(finished, traj.episode_return, 0.0).sum())
+        runner = runner._replace(params=params, opt_state=opt_state, key=key,
+                                 obs_stats=update_obs_stats(stats, traj.obs))
+        return runner, metrics
+
+    def train_chunk(runner: RunnerState):
+        runner, metrics = jax.lax.scan(train_iteration, runner, None, cfg.iterations_per_chunk)
+        episodes = metrics.pop("episodes").sum()
+        episode_return_sum = metrics.pop("episode_return_sum").sum()
+        metrics = jax.tree_util.tree_map(jnp.mean, metrics)
+        metrics["train_episodes"] = episodes
+        metrics["train_episode_return"] = episode_return_sum / jnp.maximum(episodes, 1)
+        return runner, metrics
+
+    def deterministic_policy(policy, obs, _key):
+        actor, stats = policy
+        mean, _ = policy_mean_std(actor, normalize_obs(stats, obs), cfg)
+        return jnp.clip(mean, -1.0, 1.0)
+
+    evaluate_policy = common.make_evaluator(eval_env, deterministic_policy)
+
+    def evaluate(runner: RunnerState, key: jax.Array) -> dict:
+        return evaluate_policy((runner.params["actor"], runner.obs_stats), key)
+
+    return Trainer(cfg, env, hidden, jax.jit(init), jax.jit(train_chunk), evaluate)
+
+
+def all_finite(tree: Any) -> bool:
+    return all(bool(jnp.isfinite(x).all()) for x in jax.tree_util.tree_leaves(tree)
+               if jnp.issubdtype(x.dtype, jnp.floating))
+
+
+def train(cfg: Config) -> tuple[RunnerState, Path]:
+    """The Python loop between evaluations: train a chunk, evaluate, log, checkpoint."""
+    trainer = make_train(cfg)
+    cfg = trainer.cfg
+    runner = trainer.init(jax.random.PRNGKey(cfg.seed))
+    policy_count = count_params(runner.params["actor"])
+    value_count = count_params(runner.params["critic"])
+    run_dir = common.create_run_dir(cfg.run_dir or default_run_dir(cfg), {
+        **dataclasses.asdict(cfg), "model": model_name(cfg), "hidden": trainer.hidden,
+        "policy_params": policy_count, "value_params": value_count})
+    steps_per_chunk = cfg.iterations_per_chunk * cfg.batch_size
+    total = cfg.num_chunks * steps_per_chunk
+    print(f"{model_name(cfg)}-RPO on {trainer.env.name}: hidden {trainer.hidden}, policy "
+          f"{policy_count:,} params, value {value_count:,} params")
+    print(f"{cfg.num_envs} envs x {cfg.unroll_length} steps = {cfg.batch_size:,} per batch; "
+          f"{cfg.num_chunks} chunks of {steps_per_chunk:,} steps = {total:,} steps; "
+          f"run dir {run_dir}")
+
+    start = time.time()
+    train_chunk = trainer.train_chunk.lower(runner).compile()
+    evaluate = jax.jit(trainer.evaluate).lower(runner, jax.random.PRNGKey(0)).compile()
+    compile_seconds = time.time() - start
+    print(f"compiled in {compile_seconds:.1f}s")
+
+    progress = common.Progress(total)
+    eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
+    for chunk in range(cfg.num_chunks):
+        runner, metrics = train_chunk(runner)
+        env_steps = (chunk + 1) * steps_per_chunk
+        metrics = jax.device_get(metrics)
+        if not (all_finite(metrics) and all_finite(runner.params)):
+            bad = sorted(k for k, v in metrics.items() if not np.isfinite(v)) or ["parameters"]
+            raise FloatingPointError(f"non-finite {', '.join(bad)} in the chunk ending at env step"
+                                     f" {env_steps:,}; the last good checkpoint is kept in {run_dir}")
+        eval_key, key = jax.random.split(eval_key)
+        eval_stats = jax.device_get(evaluate(runner, key))
+        record = {"seed": cfg.seed, "env_steps": env_steps,
+                  "wall_time": time.time() - start, "sps": progress.sps(env_steps),
+                  "compile_seconds": compile_seconds, "learning_rate": cfg.learning_rate,
+                  **eval_stats, **metrics}
+        common.append_metrics(run_dir, record)
+        common.save_checkpoint(run_dir / "checkpoint.npz", runner,
+                               {"env_steps": env_steps, "chunk": chunk + 1,
+                                "model": model_name(cfg), "config": dataclasses.asdict(cfg)})
+        print(progress.line(env_steps, float(eval_stats["eval_return_mean"]),
+                            float(eval_stats["eval_return_std"])), flush=True)
+    common.plot_runs([str(run_dir)], run_dir / "learning_curve.png")
+    print(f"done in {common.format_seconds(time.time() - start)}; wrote {run_dir}")
+    return runner, run_dir
+
+
+def default_run_dir(cfg: Config) -> str:
+    return f"runs/{model_name(cfg).lower()}-{cfg.task}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+# =============================================================================================
+# CLI
+# =============================================================================================
+
+
+def parse_config(argv: list[str] | None = None) -> Config:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for field in dataclasses.fields(Config):
+        flag = "--" + field.name.replace("_", "-")
+        kind = {"bool": None, "int": int, "float": float}.get(str(field.type).split(" ")[0], str)
+        if field.type == "bool":
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction,
+                                default=field.default, help=field.metadata["help"])
+        else:
+            parser.add_argument(flag, type=kind, default=field.default,
+                                choices=field.metadata.get("choices"), help=field.metadata["help"])
+    return Config(**vars(parser.parse_args(argv)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = parse_config(argv)
+    try:
+        validate(cfg)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    try:
+        train(cfg)
+    except (FileExistsError, common.CheckpointError, FloatingPointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

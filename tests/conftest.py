@@ -1,0 +1,21 @@
+"""Shared fixtures: compiled envs are expensive on the CPU, so tests share them per session."""
+
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+import common  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def cartpole():
+    """A 4-env CartpoleSwingup with a short time limit and its jitted step."""
+    env = common.make_env("CartpoleSwingup", num_envs=4, episode_length=1000)
+    return env, jax.jit(env.reset), jax.jit(env.step)

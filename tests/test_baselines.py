@@ -1,0 +1,160 @@
+"""rpo_kan.py and rpo_sinekan.py: their layers against references; the three RPO cores agree."""
+
+import dataclasses
+import inspect
+import json
+import math
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.interpolate import BSpline
+
+import rpo_kan
+import rpo_sinekan
+import rpo_trukan
+
+KAN_CFG = rpo_kan.Config(task="walk").resolved()
+SINE_CFG = rpo_sinekan.Config(task="walk").resolved()
+
+
+def test_bspline_basis_matches_scipy_inside_and_outside_the_grid():
+    knots = np.asarray(rpo_kan.spline_grid(KAN_CFG), np.float64)
+    assert len(knots) == 5 + 2 * 3 + 1
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(-1, 1, 200), rng.uniform(-3, 3, 200)])
+    with jax.enable_x64(True):
+        ours = np.asarray(rpo_kan.bspline_basis(jnp.asarray(x[:, None]), jnp.asarray(knots), 3))[:, 0]
+    chex.assert_shape(ours, (400, 8))
+    reference = np.stack([
+        np.nan_to_num(BSpline.basis_element(knots[j:j + 5], extrapolate=False)(x))
+        for j in range(8)], -1)
+    np.testing.assert_allclose(ours, reference, atol=1e-6)
+    inside = np.abs(x) < 1
+    design = BSpline.design_matrix(x[inside], knots, 3).toarray()
+    np.testing.assert_allclose(ours[inside], design, atol=1e-6)
+    np.testing.assert_allclose(ours[inside].sum(-1), 1.0, atol=1e-6)  # partition of unity
+    assert (ours[np.abs(x) >= 1 + 3 * 0.4] == 0).all()
+
+
+def test_kan_layer_far_off_grid_is_finite_and_the_silu_branch_keeps_gradient():
+    cfg = dataclasses.replace(KAN_CFG, layer_norm=False)
+    layer = rpo_kan.init_layer(jax.random.PRNGKey(0), 3, 2, cfg)
+    x = jnp.array([[50.0, -50.0, 7.0]])
+    grads = jax.grad(lambda x: rpo_kan.apply_layer(layer, x, cfg).sum())(x)
+    chex.assert_tree_all_finite(grads)
+    assert (jnp.abs(grads) > 0).all()
+    spline_grads = jax.grad(lambda l: rpo_kan.apply_layer(l, x, cfg).sum())(layer)["spline_weight"]
+    np.testing.assert_array_equal(spline_grads, 0.0)
+
+
+def test_kan_init_is_small_splines_and_uniform_base_weights():
+    layer = rpo_kan.init_layer(jax.random.PRNGKey(1), 64, 32, KAN_CFG)
+    bound = 1 / math.sqrt(64)
+    assert float(jnp.abs(layer["base_weight"]).max()) <= bound
+    assert float(jnp.abs(layer["base_weight"]).max()) > 0.9 * bound
+    assert float(jnp.abs(layer["spline_weight"]).max()) <= 0.05 / 5
+
+
+def numpy_sinekan(x, amplitude, freq, phases, bias):
+    out = np.zeros((x.shape[0], amplitude.shape[1]))
+    for o in range(amplitude.shape[1]):
+        for i in range(x.shape[1]):
+            for g in range(len(freq)):
+                out[:, o] += amplitude[i, o, g] * np.sin(freq[g] * x[:, i] + phases[i, g])
+    return out + bias
+
+
+def test_sinekan_forward_matches_a_direct_numpy_evaluation():
+    cfg = dataclasses.replace(SINE_CFG, layer_norm=False)
+    layer = rpo_sinekan.init_layer(jax.random.PRNGKey(2), 4, 3, cfg, first=True)
+    np.testing.assert_allclose(layer["freq"], np.arange(1, 9))
+    x = np.random.default_rng(3).normal(size=(6, 4)).astype(np.float32)
+    scale = np.prod([rpo_sinekan.PHASE_A * n ** -rpo_sinekan.PHASE_K + rpo_sinekan.PHASE_C
+                     for n in range(1, 8)])
+    phases = np.array([[(g / 9 + np.pi * i / 3) * scale for g in range(1, 9)] for i in range(4)])
+    np.testing.assert_allclose(rpo_sinekan.sine_phases(4, 8), phases, rtol=1e-6)
+    expected = numpy_sinekan(x, np.asarray(layer["amplitude"]), np.asarray(layer["freq"]), phases,
+                             np.asarray(layer["bias"]))
+    np.testing.assert_allclose(rpo_sinekan.apply_layer(layer, jnp.asarray(x), cfg), expected,
+                               rtol=1e-4, atol=1e-5)
+    later = rpo_sinekan.init_layer(jax.random.PRNGKey(2), 4, 3, cfg, first=False)
+    np.testing.assert_allclose(later["freq"], np.arange(1, 9) / 9, rtol=1e-6)
+    np.testing.assert_allclose(later["bias"], 1 / 3)
+
+
+@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan])
+def test_parameter_counts_fit_the_paper_budgets(module):
+    cfg = module.Config(task="walk").resolved()
+    hidden = module.choose_hidden(67, 21, cfg)
+    policy, value = module.network_sizes(67, 21, hidden, cfg)
+    assert 46_000 <= policy <= 54_000 and 35_000 <= value <= 41_000, (hidden, policy, value)
+
+
+CORE = ["count_params", "network_sizes", "choose_hidden", "ObsStats", "init_obs_stats",
+        "update_obs_stats", "normalize_obs", "policy_mean_std", "value_fn", "gaussian_log_prob",
+        "gaussian_entropy", "rpo_noise", "gae_advantages", "clipped_policy_loss",
+        "clipped_value_loss", "Batch", "rpo_loss", "AdamState", "adamw_init", "adamw_update",
+        "param_groups", "clip_by_global_norm", "RunnerState", "Transition", "Trainer",
+        "make_train", "all_finite", "train", "default_run_dir", "parse_config", "main", "validate"]
+
+
+@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan])
+def test_rpo_core_source_is_identical_to_rpo_trukan(module):
+    for name in CORE:
+        assert inspect.getsource(getattr(module, name)) == inspect.getsource(
+            getattr(rpo_trukan, name)), name
+    assert module.TASK_DEFAULTS == rpo_trukan.TASK_DEFAULTS
+
+
+def _shared_flags(module):
+    network_flags = {"order", "num_knots", "knot_low", "knot_high", "learnable_knots", "knots",
+                     "slow_lr_scale", "layer_norm", "grid", "grid_low", "grid_high"}
+    return {f.name: f.default for f in dataclasses.fields(module.Config)
+            if f.name not in network_flags}
+
+
+@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan])
+def test_every_rpo_flag_and_default_matches_rpo_trukan(module):
+    assert _shared_flags(module) == _shared_flags(rpo_trukan)
+    assert not hasattr(module.Config(), "learnable_knots")
+
+
+def test_the_three_cores_give_identical_gae_losses_and_adamw_steps():
+    rng = np.random.default_rng(4)
+    T, N = 6, 3
+    arrays = [jnp.asarray(rng.normal(size=(T, N)), jnp.float32) for _ in range(3)]
+    terminated = jnp.asarray(rng.random((T, N)) < 0.2)
+    done = terminated | jnp.asarray(rng.random((T, N)) < 0.2)
+    batch = rpo_trukan.Batch(*(jnp.asarray(rng.normal(size=s), jnp.float32)
+                               for s in [(8,), (8,), (8,), (8,), (8,), (8,)]))
+    params = {"w": jnp.asarray(rng.normal(size=(3, 2)), jnp.float32)}
+    grads = {"w": jnp.asarray(rng.normal(size=(3, 2)), jnp.float32)}
+    results = []
+    for module in (rpo_trukan, rpo_kan, rpo_sinekan):
+        cfg = module.Config(task="walk").resolved()
+        lrs, mask = module.param_groups(params, cfg)
+        results.append((
+            module.gae_advantages(*arrays, terminated, done, cfg.gamma, cfg.gae_lambda),
+            module.clipped_policy_loss(batch.logp_old, batch.value_old, batch.advantage, cfg.clip_eps),
+            module.clipped_value_loss(batch.obs, batch.value_old, batch.ret, cfg.clip_eps),
+            module.adamw_update(grads, module.adamw_init(params), params, lrs, mask, cfg),
+        ))
+    chex.assert_trees_all_equal(results[0], results[1], results[2])
+
+
+@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan])
+def test_end_to_end_on_humanoid_stand(module, tmp_path):
+    cfg = module.Config(task="stand", num_envs=8, num_eval_envs=2, unroll_length=8,
+                        num_minibatches=4, accumulate=2, update_epochs=1, eval_every=64,
+                        total_steps=128, run_dir=str(tmp_path / "run"))
+    runner, run_dir = module.train(cfg)
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["env_steps"] for r in records] == [64, 128]
+    for record in records:
+        assert all(np.isfinite(v) for v in record.values() if isinstance(v, float))
+    chex.assert_tree_all_finite(runner.params)
+    assert (run_dir / "checkpoint.npz").exists() and (run_dir / "learning_curve.png").exists()
+    assert json.loads((run_dir / "config.json").read_text())["model"] == module.model_name(cfg)

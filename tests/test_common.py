@@ -1,0 +1,176 @@
+"""common.py: env wrapper, evaluator, run directory, checkpoints, plot, bad input."""
+
+import json
+import subprocess
+import sys
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import common
+
+
+def test_env_outputs_have_the_documented_shapes_and_dtypes(cartpole):
+    env, reset, step = cartpole
+    state, obs = reset(jax.random.PRNGKey(0))
+    chex.assert_shape(obs, (4, env.obs_size))
+    state, out = step(state, jnp.zeros((4, env.action_size)))
+    chex.assert_shape([out.obs, out.final_obs], (4, env.obs_size))
+    chex.assert_shape([out.reward, out.terminated, out.truncated, out.episode_return,
+                       out.episode_length], (4,))
+    assert out.obs.dtype == jnp.float32 and out.reward.dtype == jnp.float32
+    assert out.terminated.dtype == jnp.bool_ and out.truncated.dtype == jnp.bool_
+    chex.assert_tree_all_finite(out)
+
+
+def test_episode_hitting_the_time_limit_is_truncated_and_restarts_from_a_fresh_reset(cartpole):
+    env, reset, step = cartpole
+    state, _ = reset(jax.random.PRNGKey(1))
+    actions = jnp.full((999, 4, env.action_size), 0.3)
+    run = jax.jit(lambda s: jax.lax.scan(lambda s, a: step(s, a), s, actions))
+    state, outs = run(state)
+    assert not outs.truncated.any() and not outs.terminated.any()
+    np.testing.assert_array_equal(state.t, 999)
+
+    # The wrapper's reset key for this step, to rebuild the reset it must restart from.
+    _, reset_key = jax.random.split(state.key)
+    expected = jax.vmap(env.env.reset)(jax.random.split(reset_key, 4))
+    state, out = step(state, jnp.full((4, env.action_size), 0.3))
+    assert out.truncated.all() and not out.terminated.any()
+    np.testing.assert_array_equal(out.episode_length, 1000)
+    np.testing.assert_allclose(out.episode_return, outs.reward.sum(0) + out.reward, rtol=1e-5)
+    np.testing.assert_array_equal(state.t, 0)
+    np.testing.assert_array_equal(state.episode_return, 0.0)
+    chex.assert_trees_all_close(out.obs, expected.obs)
+    assert not np.allclose(out.final_obs, out.obs), "final_obs must be the pre-reset observation"
+
+
+def test_nan_physics_is_a_termination_with_zero_reward(cartpole):
+    env, reset, step = cartpole
+    state, _ = reset(jax.random.PRNGKey(2))
+    bad = state.inner.replace(data=state.inner.data.replace(
+        qvel=state.inner.data.qvel.at[0].set(jnp.nan)))
+    state, out = step(state._replace(inner=bad), jnp.zeros((4, env.action_size)))
+    assert bool(out.terminated[0]) and not bool(out.truncated[0])
+    assert float(out.reward[0]) == 0.0
+    chex.assert_tree_all_finite((out.obs, out.final_obs, out.reward))
+
+
+def test_humanoid_env_matches_the_paper_sizes():
+    env = common.make_env("stand", num_envs=2)
+    assert (env.name, env.obs_size, env.action_size) == ("HumanoidStand", 67, 21)
+    state, obs = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    chex.assert_shape(obs, (2, 67))
+    state, out = jax.jit(env.step)(state, jnp.zeros((2, 21)))
+    chex.assert_tree_all_finite(out)
+    assert 0.0 <= float(out.reward.min()) and float(out.reward.max()) <= 1.0
+
+
+def test_evaluation_is_deterministic_for_a_fixed_key():
+    env = common.make_env("CartpoleSwingup", num_envs=8, episode_length=200)
+    policy = lambda gain, obs, key: jnp.tanh(gain * obs[:, :1])  # noqa: E731
+    evaluate = common.make_evaluator(env, policy)
+    first = evaluate(jnp.float32(2.0), jax.random.PRNGKey(3))
+    second = evaluate(jnp.float32(2.0), jax.random.PRNGKey(3))
+    chex.assert_trees_all_equal(first, second)
+    assert float(first["eval_length_mean"]) == 200.0
+    assert float(first["eval_return_min"]) <= float(first["eval_return_mean"]) <= float(
+        first["eval_return_max"])
+    other = evaluate(jnp.float32(-2.0), jax.random.PRNGKey(3))
+    assert float(other["eval_return_mean"]) != float(first["eval_return_mean"])
+
+
+def test_bad_task_name_lists_the_valid_ones():
+    with pytest.raises(ValueError, match="unknown task 'humanoid'.*stand, walk, run.*CartpoleSwingup"):
+        common.make_env("humanoid", num_envs=1)
+
+
+def _tree():
+    return {"a": jnp.arange(6.0).reshape(2, 3), "b": (jnp.int32(7), jax.random.PRNGKey(5)),
+            "c": {"d": jnp.array([True, False])}}
+
+
+def test_checkpoint_round_trip_is_exact(tmp_path):
+    path = tmp_path / "ckpt.npz"
+    meta = {"step": 12, "config": {"lr": 1e-3, "task": "walk"}}
+    common.save_checkpoint(path, _tree(), meta)
+    tree, loaded_meta = common.load_checkpoint(path, _tree())
+    chex.assert_trees_all_equal(tree, _tree())
+    assert loaded_meta == meta
+    assert [p.name for p in tmp_path.iterdir()] == ["ckpt.npz"], "no temp files left behind"
+
+
+def test_truncated_missing_and_mismatched_checkpoints_are_rejected_by_name(tmp_path):
+    path = tmp_path / "ckpt.npz"
+    common.save_checkpoint(path, _tree(), {})
+    data = path.read_bytes()
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(common.CheckpointError, match="cut.npz.*truncated or corrupt"):
+        common.load_checkpoint(cut, _tree())
+    with pytest.raises(common.CheckpointError, match="nothere.npz does not exist"):
+        common.load_checkpoint(tmp_path / "nothere.npz", _tree())
+    wrong_shape = {**_tree(), "a": jnp.zeros((3, 2))}
+    with pytest.raises(common.CheckpointError, match=r"ckpt.npz: leaf \['a'\]"):
+        common.load_checkpoint(path, wrong_shape)
+    with pytest.raises(common.CheckpointError, match="different tree"):
+        common.load_checkpoint(path, {"a": jnp.zeros((2, 3))})
+
+
+def test_overwriting_a_checkpoint_keeps_a_loadable_file(tmp_path):
+    path = tmp_path / "ckpt.npz"
+    common.save_checkpoint(path, _tree(), {"step": 1})
+    common.save_checkpoint(path, _tree(), {"step": 2})
+    assert common.load_checkpoint(path, _tree())[1] == {"step": 2}
+
+
+def test_run_dir_is_created_once_and_metrics_round_trip(tmp_path):
+    run_dir = common.create_run_dir(tmp_path / "run", {"task": "walk", "seed": 0})
+    assert json.loads((run_dir / "config.json").read_text()) == {"task": "walk", "seed": 0}
+    common.append_metrics(run_dir, {"env_steps": 10, "loss": jnp.float32(0.5)})
+    common.append_metrics(run_dir, {"env_steps": 20, "loss": np.float64(0.25)})
+    assert common.read_metrics(run_dir) == [{"env_steps": 10, "loss": 0.5},
+                                            {"env_steps": 20, "loss": 0.25}]
+    with pytest.raises(FileExistsError, match="already exists"):
+        common.create_run_dir(run_dir, {})
+
+
+def test_progress_line_reports_percent_steps_sps_eta_and_return():
+    progress = common.Progress(total_steps=1000)
+    progress.start_time -= 10.0  # pretend 10 s have passed
+    line = progress.line(250, 12.5, 1.5)
+    assert line.startswith("[ 25.0%]") and "250" in line and "ETA 0m30s" in line
+    assert "25 SPS" in line and "12.50 ± 1.50" in line
+
+
+def _fake_run(path, model, seed, offset):
+    path.mkdir()
+    (path / "config.json").write_text(json.dumps({"task": "walk", "model": model, "seed": seed}))
+    for step in range(1, 6):
+        common.append_metrics(path, {"seed": seed, "env_steps": step * 1_000_000,
+                                     "eval_return_mean": offset + 10.0 * step})
+
+
+def test_plot_command_writes_a_png_from_two_fake_runs(tmp_path):
+    _fake_run(tmp_path / "a", "TruKAN-Fixed", 0, 0.0)
+    _fake_run(tmp_path / "b", "TruKAN-Fixed", 1, 5.0)
+    _fake_run(tmp_path / "c", "KAN", 0, 2.0)
+    out = tmp_path / "fig.png"
+    result = subprocess.run([sys.executable, str(common.__file__), "plot", str(tmp_path / "a"),
+                             str(tmp_path / "b"), str(tmp_path / "c"), "-o", str(out)],
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    curves = common.load_curves([str(tmp_path / n) for n in "abc"])
+    steps, mean, low, high = common.aggregate(curves[("walk", "TruKAN-Fixed")])
+    np.testing.assert_allclose(mean, 2.5 + 10.0 * np.arange(1, 6))
+    np.testing.assert_allclose(high - low, 5.0)
+
+
+def test_plot_command_fails_cleanly_on_a_missing_run(tmp_path):
+    result = subprocess.run([sys.executable, str(common.__file__), "plot", str(tmp_path / "x"),
+                             "-o", str(tmp_path / "f.png")], capture_output=True, text=True)
+    assert result.returncode == 2 and "error:" in result.stderr and "Traceback" not in result.stderr

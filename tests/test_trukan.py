@@ -1,0 +1,270 @@
+"""rpo_trukan.py: TruKAN layer, RPO core pieces against independent references, end to end."""
+
+import dataclasses
+import json
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from scipy.interpolate import make_lsq_spline
+
+import rpo_trukan as R
+
+CFG = R.Config(task="stand").resolved()
+
+
+def numpy_trukan_edge(x, knots, order):
+    """phi basis of one edge by the formula, term by term."""
+    terms = [x ** d for d in range(order + 1)]
+    terms += [np.maximum(x - t, 0.0) ** order for t in knots]
+    return np.stack(terms, -1)
+
+
+def test_basis_matches_a_direct_numpy_evaluation_shared_and_per_output():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-2, 2, (7, 3)).astype(np.float32)
+    shared = np.sort(rng.uniform(-1, 1, (3, 5)), -1).astype(np.float32)
+    basis = np.asarray(R.trukan_basis(jnp.asarray(x), jnp.asarray(shared), 3))
+    chex.assert_shape(basis, (7, 3, 9))
+    for i in range(3):
+        np.testing.assert_allclose(basis[:, i], numpy_trukan_edge(x[:, i], shared[i], 3),
+                                   rtol=1e-5, atol=1e-6)
+    per_output = np.sort(rng.uniform(-1, 1, (3, 4, 5)), -1).astype(np.float32)
+    basis = np.asarray(R.trukan_basis(jnp.asarray(x), jnp.asarray(per_output), 3))
+    chex.assert_shape(basis, (7, 3, 4, 9))
+    for i in range(3):
+        for o in range(4):
+            np.testing.assert_allclose(basis[:, i, o],
+                                       numpy_trukan_edge(x[:, i], per_output[i, o], 3),
+                                       rtol=1e-5, atol=1e-6)
+
+
+def test_truncated_power_basis_spans_the_cubic_b_spline_space():
+    # Least-squares fits of a smooth target with the two bases agree (same function space).
+    x = np.linspace(-1, 1, 400)
+    y = np.sin(3 * x) + 0.5 * np.cos(7 * x) + x ** 2
+    interior = np.linspace(-1, 1, 7)[1:-1]
+    with jax.enable_x64(True):
+        design = np.asarray(R.trukan_basis(jnp.asarray(x[:, None]), jnp.asarray(interior[None]), 3))
+    design = design[:, 0, :]
+    coef, *_ = np.linalg.lstsq(design, y, rcond=None)
+    ours = design @ coef
+    full_knots = np.concatenate([[-1.0] * 4, interior, [1.0] * 4])
+    reference = make_lsq_spline(x, y, full_knots, k=3)(x)
+    assert np.linalg.norm(ours - reference) / np.linalg.norm(reference) < 1e-6
+
+
+def test_fixed_knots_are_the_interior_points_and_learnable_knots_start_there():
+    np.testing.assert_allclose(R.fixed_knots(CFG), np.linspace(-1, 1, 7)[1:-1], atol=1e-7)
+    learn = dataclasses.replace(CFG, learnable_knots=True)
+    layer = R.init_layer(jax.random.PRNGKey(0), 4, 3, learn)
+    chex.assert_trees_all_close(R.layer_knots(layer, learn),
+                                jnp.broadcast_to(R.fixed_knots(CFG), (4, 5)), atol=1e-6)
+
+
+@pytest.mark.parametrize("knots", ["shared", "per-output"])
+def test_learnable_knots_stay_increasing_inside_the_range_when_pushed_together(knots):
+    cfg = dataclasses.replace(CFG, learnable_knots=True, knots=knots, learning_rate=0.1)
+    layer = R.init_layer(jax.random.PRNGKey(1), 4, 3, cfg)
+    expected = (4, 6) if knots == "shared" else (4, 3, 6)
+    chex.assert_shape(layer["knot_logits"], expected)
+    centres = jnp.linspace(-0.2, 0.2, 4).reshape((4,) + (1,) * (len(expected) - 1))
+    target = jnp.broadcast_to(centres, expected[:-1] + (1,))
+
+    def squeeze_together(logits):  # every knot of an edge pulled onto one point
+        return ((R.knots_from_logits(logits, cfg) - target) ** 2).sum()
+
+    logits, state = layer["knot_logits"], R.adamw_init(layer["knot_logits"])
+    start_spread = None
+    for _ in range(200):
+        grads = jax.grad(squeeze_together)(logits)
+        logits, state = R.adamw_update(grads, state, logits, 0.1 * cfg.slow_lr_scale, 1.0, cfg)
+        knots_now = R.knots_from_logits(logits, cfg)
+        assert bool((jnp.diff(knots_now, axis=-1) > 0).all()), "knots must stay strictly increasing"
+        assert bool((knots_now > cfg.knot_low).all() and (knots_now < cfg.knot_high).all())
+        spread = float((knots_now[..., -1] - knots_now[..., 0]).mean())
+        start_spread = start_spread or spread
+    assert spread < 0.5 * start_spread, "the loss should have moved the knots together"
+
+
+@pytest.mark.parametrize("knots", ["shared", "per-output"])
+def test_layer_output_shapes_and_edge_formula(knots):
+    cfg = dataclasses.replace(CFG, knots=knots, layer_norm=False)
+    layer = R.init_layer(jax.random.PRNGKey(2), 3, 2, cfg)
+    layer = {**layer, "bias": jnp.array([0.5, -1.0])}
+    x = jax.random.normal(jax.random.PRNGKey(3), (5, 3))
+    y = R.apply_layer(layer, x, cfg)
+    chex.assert_shape(y, (5, 2))
+    knots_np = np.asarray(R.layer_knots(layer, cfg))
+    coef = np.asarray(layer["coef"])
+    expected = np.zeros((5, 2))
+    for o in range(2):
+        for i in range(3):
+            edge_knots = knots_np[i] if knots == "shared" else knots_np[i, o]
+            expected[:, o] += numpy_trukan_edge(np.asarray(x[:, i]), edge_knots, 3) @ coef[i, o]
+    np.testing.assert_allclose(y, expected + np.array([0.5, -1.0]), rtol=1e-5, atol=1e-6)
+
+
+def test_huge_inputs_give_finite_outputs_and_gradients():
+    cfg = dataclasses.replace(CFG, learnable_knots=True, knots="per-output")
+    params = R.init_network(jax.random.PRNGKey(4), 67, 42, 39, cfg)
+    x = 1e4 * jax.random.normal(jax.random.PRNGKey(5), (16, 67))
+    out, grads = jax.value_and_grad(lambda p: R.apply_network(p, x, cfg).sum())(params)
+    chex.assert_tree_all_finite((out, grads))
+
+
+def test_parameter_counts_fit_the_paper_budgets_at_width_39():
+    hidden = R.choose_hidden(67, 21, CFG)
+    policy, value = R.network_sizes(67, 21, hidden, CFG)
+    assert hidden == 39
+    assert 48_000 <= policy <= 53_000 and 36_000 <= value <= 40_000
+    learn = dataclasses.replace(CFG, learnable_knots=True)
+    assert R.network_sizes(67, 21, 39, learn)[0] - policy == 6 * (67 + 39 + 39)  # K + 1 logits per input
+
+
+def test_adamw_matches_optax_with_two_groups_and_weight_decay():
+    cfg = dataclasses.replace(CFG, learning_rate=3e-3, weight_decay=1e-2)
+    keys = jax.random.split(jax.random.PRNGKey(6), 3)
+    params = {"layer0": {"coef": jax.random.normal(keys[0], (4, 3, 9)), "bias": jnp.ones(3),
+                         "knot_logits": jax.random.normal(keys[1], (4, 6))}}
+    labels = {"layer0": {"coef": "main", "bias": "main", "knot_logits": "slow"}}
+    mask = lambda p: jax.tree_util.tree_map(lambda x: x.ndim >= 2, p)  # noqa: E731
+    reference = optax.multi_transform({
+        "main": optax.adamw(3e-3, b1=0.9, b2=0.99, eps=1e-8, weight_decay=1e-2, mask=mask),
+        "slow": optax.adamw(3e-4, b1=0.9, b2=0.99, eps=1e-8, weight_decay=1e-2, mask=mask),
+    }, labels)
+    ref_params, ref_state = params, reference.init(params)
+    ours, state = params, R.adamw_init(params)
+    learning_rates, decay_mask = R.param_groups(params, cfg)
+    for step in range(20):
+        grads = jax.tree_util.tree_map(
+            lambda p: jax.random.normal(jax.random.PRNGKey(100 + step), p.shape), params)
+        updates, ref_state = reference.update(grads, ref_state, ref_params)
+        ref_params = optax.apply_updates(ref_params, updates)
+        ours, state = R.adamw_update(grads, state, ours, learning_rates, decay_mask, cfg)
+    chex.assert_trees_all_close(ours, ref_params, rtol=1e-6, atol=1e-6)
+
+
+def numpy_gae(rewards, values, next_values, terminated, truncated, gamma, lam):
+    T, N = rewards.shape
+    advantages = np.zeros((T, N))
+    for n in range(N):
+        running = 0.0
+        for t in reversed(range(T)):
+            if terminated[t, n]:
+                delta, running = rewards[t, n] - values[t, n], 0.0
+            else:
+                delta = rewards[t, n] + gamma * next_values[t, n] - values[t, n]
+                if truncated[t, n]:
+                    running = 0.0
+            running = delta + gamma * lam * running
+            advantages[t, n] = running
+    return advantages, advantages + values
+
+
+def test_gae_matches_a_numpy_loop_with_terminations_and_truncations():
+    rng = np.random.default_rng(7)
+    T, N = 12, 5
+    rewards, values, next_values = (rng.normal(size=(T, N)).astype(np.float32) for _ in range(3))
+    terminated = rng.random((T, N)) < 0.15
+    truncated = (rng.random((T, N)) < 0.15) & ~terminated
+    assert terminated.any() and truncated.any()
+    adv, ret = R.gae_advantages(jnp.asarray(rewards), jnp.asarray(values),
+                                jnp.asarray(next_values), jnp.asarray(terminated),
+                                jnp.asarray(terminated | truncated), 0.97, 0.95)
+    ref_adv, ref_ret = numpy_gae(rewards, values, next_values, terminated, truncated, 0.97, 0.95)
+    np.testing.assert_allclose(adv, ref_adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ret, ref_ret, rtol=1e-5, atol=1e-5)
+
+
+def test_clipped_losses_against_hand_computed_values():
+    logp = jnp.array([0.1, -0.3])
+    advantages = jnp.array([1.0, -2.0])
+    loss, approx_kl, clip_fraction = R.clipped_policy_loss(logp, jnp.zeros(2), advantages, 0.2)
+    # ratios e^0.1 = 1.105171 (inside the clip) and e^-0.3 = 0.740818 (clipped to 0.8):
+    # -(1.105171 * 1 + min(0.740818 * -2, 0.8 * -2)) / 2 = -(1.105171 - 1.6) / 2
+    np.testing.assert_allclose(loss, 0.2474145, rtol=1e-6)
+    np.testing.assert_allclose(approx_kl, ((1.105171 - 1 - 0.1) + (0.740818 - 1 + 0.3)) / 2,
+                               rtol=1e-5)
+    np.testing.assert_allclose(clip_fraction, 0.5)
+    v_loss = R.clipped_value_loss(jnp.array([1.0, 2.0]), jnp.array([0.5, 2.1]),
+                                  jnp.array([1.5, 1.0]), 0.2)
+    # max(0.25, (0.7 - 1.5)^2 = 0.64) and max(1, (2.0 - 1)^2 = 1) -> 0.5 * (0.64 + 1) / 2
+    np.testing.assert_allclose(v_loss, 0.41, rtol=1e-6)
+
+
+def constant_actor(cfg, mean, raw_std):
+    """An actor whose output is its bias: zero coefficients make every edge vanish."""
+    params = R.init_network(jax.random.PRNGKey(0), 2, 2, 3, cfg)
+    params = jax.tree_util.tree_map(jnp.zeros_like, params)
+    params["layer2"]["bias"] = jnp.array([mean, raw_std])
+    return params
+
+
+@pytest.mark.parametrize("perturb", ["rollout", "update"])
+def test_rpo_loss_against_hand_computed_values(perturb):
+    cfg = dataclasses.replace(CFG, perturb=perturb, zeta=0.5, ent_coef=0.01, vf_coef=0.5,
+                              layer_norm=False)
+    actor = constant_actor(cfg, 0.2, 0.0)  # mu = 0.2, sigma = softplus(0) + 1e-3
+    critic = jax.tree_util.tree_map(jnp.zeros_like, R.init_network(jax.random.PRNGKey(1), 2, 1, 3, cfg))
+    sigma = np.log(2.0) + 1e-3
+    action = np.array([[0.5], [-0.4]])
+    logp_old = np.array([-1.0, -0.5])
+    adv = np.array([1.0, 3.0])
+    batch = R.Batch(obs=jnp.zeros((2, 2)), action=jnp.asarray(action), logp_old=jnp.asarray(logp_old),
+                    value_old=jnp.array([0.1, -0.1]), advantage=jnp.asarray(adv),
+                    ret=jnp.array([1.0, 0.0]))
+    key = jax.random.PRNGKey(8)
+    loss, metrics = R.rpo_loss({"actor": actor, "critic": critic}, batch, key, cfg)
+
+    mu = 0.2 + (np.asarray(R.rpo_noise(key, (2, 1), 0.5)) if perturb == "update" else 0.0)
+    logp = (-0.5 * ((action - mu) / sigma) ** 2 - np.log(sigma) - 0.5 * np.log(2 * np.pi)).sum(-1)
+    norm_adv = (adv - adv.mean()) / (adv.std() + 1e-8)  # = [-1, 1]
+    ratio = np.exp(logp - logp_old)
+    pg = -np.minimum(ratio * norm_adv, np.clip(ratio, 0.8, 1.2) * norm_adv).mean()
+    # V = 0 everywhere: clipped V_old + clip(-V_old) = 0 too, so 0.5 * mean(R^2) = 0.25
+    entropy = 0.5 + 0.5 * np.log(2 * np.pi) + np.log(sigma)
+    np.testing.assert_allclose(metrics["policy_loss"], pg, rtol=1e-5)
+    np.testing.assert_allclose(metrics["value_loss"], 0.25, rtol=1e-6)
+    np.testing.assert_allclose(metrics["entropy"], entropy, rtol=1e-6)
+    np.testing.assert_allclose(loss, pg + 0.5 * 0.25 - 0.01 * entropy, rtol=1e-5)
+    if perturb == "update":  # a fresh z per evaluation: another key, another loss
+        other, _ = R.rpo_loss({"actor": actor, "critic": critic}, batch, jax.random.PRNGKey(9), cfg)
+        assert float(other) != float(loss)
+
+
+def test_obs_stats_merge_matches_numpy_mean_and_variance():
+    rng = np.random.default_rng(9)
+    chunks = [rng.normal(3.0, 2.0, (n, 4)).astype(np.float32) for n in (5, 17, 40)]
+    stats = R.init_obs_stats(4)
+    for chunk in chunks:
+        stats = R.update_obs_stats(stats, jnp.asarray(chunk))
+    everything = np.concatenate(chunks)
+    np.testing.assert_allclose(stats.mean, everything.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(stats.m2 / stats.count, everything.var(0), rtol=1e-4)
+    normalized = R.normalize_obs(stats, jnp.asarray(everything))
+    np.testing.assert_allclose(normalized.mean(0), 0.0, atol=1e-4)
+
+
+def test_end_to_end_on_humanoid_stand_writes_finite_metrics_and_a_checkpoint(tmp_path):
+    cfg = R.Config(task="stand", num_envs=8, num_eval_envs=2, unroll_length=8,
+                   num_minibatches=4, accumulate=2, update_epochs=1, eval_every=64,
+                   total_steps=128, run_dir=str(tmp_path / "run"))
+    trainer = R.make_train(cfg)
+    initial = trainer.init(jax.random.PRNGKey(cfg.seed))
+    runner, run_dir = R.train(cfg)
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["env_steps"] for r in records] == [64, 128]
+    for record in records:
+        assert all(np.isfinite(v) for v in record.values() if isinstance(v, float))
+        assert {"eval_return_mean", "policy_loss", "value_loss", "entropy", "approx_kl",
+                "clip_fraction", "sps", "learning_rate"} <= set(record)
+    assert not np.allclose(runner.params["actor"]["layer0"]["coef"],
+                           initial.params["actor"]["layer0"]["coef"])
+    assert (run_dir / "checkpoint.npz").stat().st_size > 0
+    assert (run_dir / "learning_curve.png").stat().st_size > 0
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["model"] == "TruKAN-Fixed" and config["hidden"] == 39
