@@ -237,9 +237,17 @@ def create_run_dir(run_dir: str | os.PathLike, config: dict) -> Path:
 
 def append_metrics(run_dir: str | os.PathLike, record: dict) -> None:
     """Append one JSON object (numbers made plain floats) to RUN_DIR/metrics.jsonl."""
-    plain = {k: _plain(v) for k, v in record.items()}
     with open(Path(run_dir) / "metrics.jsonl", "a") as f:
-        f.write(json.dumps(plain) + "\n")
+        f.write(json.dumps({k: plain(v) for k, v in record.items()}) + "\n")
+
+
+def write_metrics(run_dir: str | os.PathLike, records: list[dict]) -> None:
+    """Replace RUN_DIR/metrics.jsonl with these records, atomically (used on resume)."""
+    path = Path(run_dir) / "metrics.jsonl"
+    lines = "".join(json.dumps({k: plain(v) for k, v in r.items()}) + "\n" for r in records)
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text(lines)
+    os.replace(tmp, path)
 
 
 def read_metrics(run_dir: str | os.PathLike) -> list[dict]:
@@ -249,7 +257,8 @@ def read_metrics(run_dir: str | os.PathLike) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def _plain(value: Any) -> Any:
+def plain(value: Any) -> Any:
+    """A JSON-able Python value for a number, array or string."""
     if isinstance(value, (str, bool, type(None))):
         return value
     array = np.asarray(value)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import sys
 import time
@@ -43,7 +44,8 @@ def _flag(default, help_text: str, **kwargs):
 class Config:
     task: str = _flag("stand", "stand, walk, run (MuJoCo Playground humanoids) or any playground "
                                "DM Control Suite name, e.g. CartpoleSwingup")
-    seed: int = _flag(0, "random seed")
+    seed: int = _flag(0, "random seed (seeds seed .. seed + num_seeds - 1 with --num-seeds)")
+    num_seeds: int = _flag(1, "independent seeds trained together in one program (vmap)")
     total_steps: int = _flag(32_000_000, "environment steps to train for")
     num_envs: int = _flag(4096, "parallel training envs")
     num_eval_envs: int = _flag(128, "eval envs (one deterministic episode each)")
@@ -70,7 +72,8 @@ class Config:
     adam_eps: float = _flag(1e-8, "AdamW epsilon")
     weight_decay: float = _flag(1e-4, "decoupled weight decay (on weight tensors, ndim >= 2)")
     max_grad_norm: float = _flag(0.5, "global gradient-norm clip (0 disables)")
-    min_std: float = _flag(1e-3, "policy std = softplus(raw) + min_std")
+    min_std: float = _flag(1e-3, "policy std = min_std + (max_std - min_std) sigmoid(raw)")
+    max_std: float = _flag(1.0, "upper bound of the policy std (actions live in [-1, 1])")
     episode_length: int = _flag(common.EPISODE_LENGTH, "time limit (truncation, bootstrapped)")
     impl: str = _flag("jax", "MJX implementation: jax (pure MJX, the paper's) or warp "
                              "(needs warp-lang and a GPU)", choices=("jax", "warp"))
@@ -107,7 +110,7 @@ class Config:
 def validate(cfg: Config) -> None:
     """Raise ValueError with one clear sentence for a configuration that cannot run."""
     common.resolve_task(cfg.task)
-    for name in ("total_steps", "num_envs", "num_eval_envs", "eval_every", "unroll_length",
+    for name in ("num_seeds", "total_steps", "num_envs", "num_eval_envs", "eval_every", "unroll_length",
                  "num_minibatches", "accumulate", "update_epochs", "episode_length"):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
@@ -117,6 +120,8 @@ def validate(cfg: Config) -> None:
     if cfg.num_minibatches % cfg.accumulate:
         raise ValueError(f"--num-minibatches {cfg.num_minibatches} is not a multiple of "
                          f"--accumulate {cfg.accumulate}")
+    if not 0 < cfg.min_std < cfg.max_std:
+        raise ValueError(f"need 0 < --min-std < --max-std, got {cfg.min_std}, {cfg.max_std}")
     if cfg.hidden is not None and cfg.hidden <= 0:
         raise ValueError(f"--hidden must be positive, got {cfg.hidden}")
     validate_network(cfg)
@@ -273,10 +278,12 @@ def normalize_obs(stats: ObsStats, obs: jax.Array) -> jax.Array:
 
 
 def policy_mean_std(actor: dict, obs: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
-    # softplus rather than exp: the KAN output is a polynomial of its input, and exp of it
-    # can overflow where softplus only grows linearly.
+    # A bounded std: actions are clipped to [-1, 1], so a wider Gaussian costs the policy
+    # nothing while the entropy bonus pays for it, and an unbounded std grows without end
+    # (measured: mean log-std ~12 after 27M HumanoidWalk steps with softplus). Bounding it
+    # also keeps exp of a polynomial KAN output out of the picture.
     mean, raw_std = jnp.split(apply_network(actor, obs, cfg), 2, axis=-1)
-    return mean, jax.nn.softplus(raw_std) + cfg.min_std
+    return mean, cfg.min_std + (cfg.max_std - cfg.min_std) * jax.nn.sigmoid(raw_std)
 
 
 def value_fn(critic: dict, obs: jax.Array, cfg: Config) -> jax.Array:
@@ -443,12 +450,13 @@ class Transition(NamedTuple):
 
 
 class Trainer(NamedTuple):
+    """One seed's pure functions; `train` vmaps them over the seeds."""
     cfg: Config
     env: common.VecEnv
     hidden: int
     init: Callable[[jax.Array], RunnerState]
-    train_chunk: Callable[[RunnerState], tuple[RunnerState, dict]]  # jitted
-    evaluate: Callable[[RunnerState, jax.Array], dict]  # jitted
+    train_chunk: Callable[[RunnerState], tuple[RunnerState, dict]]
+    evaluate: Callable[[RunnerState, jax.Array], dict]
 
 
 def make_train(cfg: Config) -> Trainer:
@@ -466,7 +474,7 @@ def make_train(cfg: Config) -> Trainer:
             "actor": init_network(actor_key, env.obs_size, 2 * env.action_size, hidden, cfg),
             "critic": init_network(critic_key, env.obs_size, 1, hidden, cfg),
         }
-        env_state, obs = env.reset(env_key)
+        env_state, obs = env.reset(env_key, stagger=True)
         return RunnerState(params, adamw_init(params), init_obs_stats(env.obs_size),
                            env_state, obs, key)
 
@@ -558,7 +566,7 @@ def make_train(cfg: Config) -> Trainer:
     def evaluate(runner: RunnerState, key: jax.Array) -> dict:
         return evaluate_policy((runner.params["actor"], runner.obs_stats), key)
 
-    return Trainer(cfg, env, hidden, jax.jit(init), jax.jit(train_chunk), evaluate)
+    return Trainer(cfg, env, hidden, init, train_chunk, evaluate)
 
 
 def all_finite(tree: Any) -> bool:
@@ -566,52 +574,155 @@ def all_finite(tree: Any) -> bool:
                if jnp.issubdtype(x.dtype, jnp.floating))
 
 
-def train(cfg: Config) -> tuple[RunnerState, Path]:
-    """The Python loop between evaluations: train a chunk, evaluate, log, checkpoint."""
+def check_finite(metrics: dict, runner: RunnerState, env_steps: int, run_dir: Path) -> None:
+    """Stop the run, naming the step and what went bad, before anything is saved."""
+    bad = sorted(k for k, v in metrics.items() if not np.isfinite(v).all())
+    if not all_finite(runner.params):
+        bad.append("parameters")
+    if bad:
+        raise FloatingPointError(f"non-finite {', '.join(bad)} in the chunk ending at env step "
+                                 f"{env_steps:,}; the last good checkpoint is kept in {run_dir}")
+
+
+def run_config(cfg: Config, trainer: Trainer, runner: RunnerState) -> dict:
+    """What config.json records: every flag plus the derived model, width and counts."""
+    return {**dataclasses.asdict(cfg), "model": model_name(cfg), "hidden": trainer.hidden,
+            "policy_params": count_params(runner.params["actor"]),
+            "value_params": count_params(runner.params["critic"])}
+
+
+# Flags that may differ when a run is resumed: where it lives and how long it goes on.
+RESUMABLE_CHANGES = ("run_dir", "total_steps")
+
+
+def resume_config(run_dir: Path, overrides: dict) -> Config:
+    """The saved Config of run_dir, with the explicitly given flags checked against it."""
+    path = run_dir / "config.json"
+    if not path.exists():
+        raise common.CheckpointError(f"cannot resume: {path} does not exist")
+    saved = json.loads(path.read_text())
+    names = {f.name for f in dataclasses.fields(Config)}
+    if saved.get("model") is None or not set(saved) - {"model", "hidden", "policy_params",
+                                                        "value_params"} <= names:
+        raise common.CheckpointError(f"cannot resume: {run_dir} was written by another model "
+                                     f"({saved.get('model')}), not by this file")
+    cfg = Config(**{k: saved[k] for k in names if k in saved})
+    if saved["model"] != model_name(cfg):
+        raise common.CheckpointError(f"cannot resume: {run_dir} holds a {saved['model']} run")
+    for name, value in overrides.items():
+        if name not in RESUMABLE_CHANGES and value != getattr(cfg, name):
+            raise ValueError(f"--{name.replace('_', '-')} {value} differs from the resumed run's "
+                             f"{getattr(cfg, name)}; only {', '.join(RESUMABLE_CHANGES)} may change")
+    return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if k in RESUMABLE_CHANGES},
+                               run_dir=str(run_dir))
+
+
+def seed_sharding(cfg: Config, runner: RunnerState) -> tuple[Any, Any]:
+    """(runner sharding, replicated sharding): how the (seeds, ...) state lies on the devices.
+
+    With several devices the seed axis is split over them when it divides evenly, else (one
+    seed) the env axis is; the rest is replicated. jit then runs each shard where it lies,
+    and XLA inserts the gradient all-reduce where envs are split: no hand-written collectives.
+    """
+    devices = jax.devices()
+    mesh = jax.sharding.Mesh(np.array(devices), ("devices",))
+    spec = jax.sharding.PartitionSpec
+    replicated = jax.sharding.NamedSharding(mesh, spec())
+    if len(devices) == 1:
+        return jax.tree_util.tree_map(lambda _: replicated, runner), replicated
+    if cfg.num_seeds % len(devices) == 0:
+        split = jax.sharding.NamedSharding(mesh, spec("devices"))
+        return jax.tree_util.tree_map(lambda _: split, runner), replicated
+    if cfg.num_seeds == 1 and cfg.num_envs % len(devices) == 0:
+        by_env = jax.sharding.NamedSharding(mesh, spec(None, "devices"))
+        env_leaf = lambda x: by_env if x.ndim >= 2 and x.shape[1] == cfg.num_envs else replicated  # noqa: E731
+        return runner._replace(env_state=jax.tree_util.tree_map(env_leaf, runner.env_state),
+                               obs=env_leaf(runner.obs),
+                               **{name: jax.tree_util.tree_map(lambda _: replicated,
+                                                               getattr(runner, name))
+                                  for name in ("params", "opt_state", "obs_stats", "key")}
+                               ), replicated
+    raise ValueError(f"--num-seeds {cfg.num_seeds} and --num-envs {cfg.num_envs} cannot be "
+                     f"split over {len(devices)} devices")
+
+
+def init_runners(trainer: Trainer) -> RunnerState:
+    """Runner states of all seeds stacked on a leading axis: seed s uses PRNGKey(seed + s)."""
+    cfg = trainer.cfg
+    keys = jnp.stack([jax.random.PRNGKey(cfg.seed + s) for s in range(cfg.num_seeds)])
+    return jax.jit(jax.vmap(trainer.init))(keys)
+
+
+def train(cfg: Config, resume: bool = False) -> tuple[RunnerState, Path]:
+    """The Python loop between evaluations: train a chunk, evaluate, checkpoint, log.
+
+    All seeds run in one jitted program (vmap). With resume, the run continues from
+    RUN_DIR/checkpoint.npz (params, optimiser states, normalisers, env states, rngs and
+    metrics so far), so it ends exactly as if uninterrupted.
+    """
     trainer = make_train(cfg)
     cfg = trainer.cfg
-    runner = trainer.init(jax.random.PRNGKey(cfg.seed))
-    policy_count = count_params(runner.params["actor"])
-    value_count = count_params(runner.params["critic"])
-    run_dir = common.create_run_dir(cfg.run_dir or default_run_dir(cfg), {
-        **dataclasses.asdict(cfg), "model": model_name(cfg), "hidden": trainer.hidden,
-        "policy_params": policy_count, "value_params": value_count})
+    seeds = [cfg.seed + s for s in range(cfg.num_seeds)]
+    runner = init_runners(trainer)
+    config = run_config(cfg, trainer, jax.tree_util.tree_map(lambda x: x[0], runner))
+    history: list[dict] = []
+    if resume:
+        run_dir = Path(cfg.run_dir)
+        runner, meta = common.load_checkpoint(run_dir / "checkpoint.npz", runner)
+        if meta.get("model") != config["model"]:
+            raise common.CheckpointError(f"checkpoint {run_dir / 'checkpoint.npz'} is from "
+                                         f"{meta.get('model')}, not {config['model']}")
+        history = meta["metrics"]
+        common.write_metrics(run_dir, history)
+    else:
+        run_dir = common.create_run_dir(cfg.run_dir or default_run_dir(cfg), config)
+    done_chunks = len(history) // cfg.num_seeds
     steps_per_chunk = cfg.iterations_per_chunk * cfg.batch_size
     total = cfg.num_chunks * steps_per_chunk
-    print(f"{model_name(cfg)}-RPO on {trainer.env.name}: hidden {trainer.hidden}, policy "
-          f"{policy_count:,} params, value {value_count:,} params")
-    print(f"{cfg.num_envs} envs x {cfg.unroll_length} steps = {cfg.batch_size:,} per batch; "
-          f"{cfg.num_chunks} chunks of {steps_per_chunk:,} steps = {total:,} steps; "
-          f"run dir {run_dir}")
+    print(f"{config['model']}-RPO on {trainer.env.name}: hidden {trainer.hidden}, policy "
+          f"{config['policy_params']:,} params, value {config['value_params']:,} params")
+    print(f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs x {cfg.unroll_length} steps per batch; "
+          f"{cfg.num_chunks} chunks of {steps_per_chunk:,} steps = {total:,} steps per seed on "
+          f"{jax.device_count()} device(s); run dir {run_dir}"
+          + (f"; resuming after chunk {done_chunks}" if resume else ""))
 
+    sharding, replicated = seed_sharding(cfg, runner)
+    runner = jax.device_put(runner, sharding)
+    eval_keys = jnp.stack([jax.random.PRNGKey(s + 1_000_003) for s in seeds])
     start = time.time()
-    train_chunk = trainer.train_chunk.lower(runner).compile()
-    evaluate = jax.jit(trainer.evaluate).lower(runner, jax.random.PRNGKey(0)).compile()
+    train_chunk = jax.jit(jax.vmap(trainer.train_chunk), out_shardings=(sharding, replicated)
+                          ).lower(runner).compile()
+    evaluate = jax.jit(jax.vmap(trainer.evaluate)).lower(runner, eval_keys).compile()
     compile_seconds = time.time() - start
     print(f"compiled in {compile_seconds:.1f}s")
 
-    progress = common.Progress(total)
-    eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
-    for chunk in range(cfg.num_chunks):
+    progress = common.Progress(total * cfg.num_seeds, start_step=done_chunks * steps_per_chunk * cfg.num_seeds)
+    for chunk in range(done_chunks, cfg.num_chunks):
         runner, metrics = train_chunk(runner)
         env_steps = (chunk + 1) * steps_per_chunk
         metrics = jax.device_get(metrics)
-        if not (all_finite(metrics) and all_finite(runner.params)):
-            bad = sorted(k for k, v in metrics.items() if not np.isfinite(v)) or ["parameters"]
-            raise FloatingPointError(f"non-finite {', '.join(bad)} in the chunk ending at env step"
-                                     f" {env_steps:,}; the last good checkpoint is kept in {run_dir}")
-        eval_key, key = jax.random.split(eval_key)
-        eval_stats = jax.device_get(evaluate(runner, key))
-        record = {"seed": cfg.seed, "env_steps": env_steps,
-                  "wall_time": time.time() - start, "sps": progress.sps(env_steps),
-                  "compile_seconds": compile_seconds, "learning_rate": cfg.learning_rate,
-                  **eval_stats, **metrics}
-        common.append_metrics(run_dir, record)
+        check_finite(metrics, runner, env_steps, run_dir)
+        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, chunk)
+        stats = jax.device_get(evaluate(runner, keys))
+        sps = progress.sps(env_steps * cfg.num_seeds)
+        records = [{"seed": seed, "env_steps": env_steps, "wall_time": time.time() - start,
+                    "sps": sps, "compile_seconds": compile_seconds,
+                    "learning_rate": cfg.learning_rate,
+                    **{k: common.plain(v[s]) for k, v in {**stats, **metrics}.items()}}
+                   for s, seed in enumerate(seeds)]
+        history.extend(records)
         common.save_checkpoint(run_dir / "checkpoint.npz", runner,
-                               {"env_steps": env_steps, "chunk": chunk + 1,
-                                "model": model_name(cfg), "config": dataclasses.asdict(cfg)})
-        print(progress.line(env_steps, float(eval_stats["eval_return_mean"]),
-                            float(eval_stats["eval_return_std"])), flush=True)
+                               {"env_steps": env_steps, "model": config["model"],
+                                "config": dataclasses.asdict(cfg), "metrics": history})
+        for record in records:
+            common.append_metrics(run_dir, record)
+        returns = np.array([r["eval_return_mean"] for r in records])
+        print(progress.line(env_steps * cfg.num_seeds, float(returns.mean()),
+                            float(returns.std())), flush=True)
+        if cfg.num_seeds > 1:
+            for record in records:
+                print(f"    seed {record['seed']}: eval return {record['eval_return_mean']:.2f}"
+                      f" ± {record['eval_return_std']:.2f}")
     common.plot_runs([str(run_dir)], run_dir / "learning_curve.png")
     print(f"done in {common.format_seconds(time.time() - start)}; wrote {run_dir}")
     return runner, run_dir
@@ -626,31 +737,43 @@ def default_run_dir(cfg: Config) -> str:
 # =============================================================================================
 
 
-def parse_config(argv: list[str] | None = None) -> Config:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+class OneLineParser(argparse.ArgumentParser):
+    def error(self, message):  # one clear line and exit code 2, no usage dump
+        self.exit(2, f"error: {message} (see --help)\n")
+
+
+def parse_args(argv: list[str] | None = None) -> tuple[Config, dict, str | None]:
+    """(config, the flags given explicitly, --resume RUN_DIR or None)."""
+    argv = sys.argv[1:] if argv is None else argv
+    parser = OneLineParser(description=__doc__.split("\n\n")[0],
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--resume", default=None, metavar="RUN_DIR",
+                        help="continue this run from its checkpoint (its saved flags are used)")
     for field in dataclasses.fields(Config):
         flag = "--" + field.name.replace("_", "-")
-        kind = {"bool": None, "int": int, "float": float}.get(str(field.type).split(" ")[0], str)
+        kind = {"int": int, "float": float}.get(str(field.type).split(" ")[0], str)
         if field.type == "bool":
             parser.add_argument(flag, action=argparse.BooleanOptionalAction,
                                 default=field.default, help=field.metadata["help"])
         else:
             parser.add_argument(flag, type=kind, default=field.default,
                                 choices=field.metadata.get("choices"), help=field.metadata["help"])
-    return Config(**vars(parser.parse_args(argv)))
+    args = vars(parser.parse_args(argv))
+    resume = args.pop("resume")
+    given = {name for name in args
+             if any(a.split("=")[0] in ("--" + name.replace("_", "-"),
+                                        "--no-" + name.replace("_", "-")) for a in argv)}
+    return Config(**args), {name: args[name] for name in given}, resume
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = parse_config(argv)
+    cfg, given, resume = parse_args(argv)
     try:
+        if resume:
+            cfg = resume_config(Path(resume), given)
         validate(cfg)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    try:
-        train(cfg)
-    except (FileExistsError, common.CheckpointError, FloatingPointError) as err:
+        train(cfg, resume=bool(resume))
+    except (ValueError, FileExistsError, common.CheckpointError, FloatingPointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -98,7 +98,8 @@ CORE = ["count_params", "network_sizes", "choose_hidden", "ObsStats", "init_obs_
         "gaussian_entropy", "rpo_noise", "gae_advantages", "clipped_policy_loss",
         "clipped_value_loss", "Batch", "rpo_loss", "AdamState", "adamw_init", "adamw_update",
         "param_groups", "clip_by_global_norm", "RunnerState", "Transition", "Trainer",
-        "make_train", "all_finite", "train", "default_run_dir", "parse_config", "main", "validate"]
+        "make_train", "all_finite", "check_finite", "seed_sharding", "init_runners", "run_config", "resume_config", "train",
+        "default_run_dir", "OneLineParser", "parse_args", "main", "validate"]
 
 
 @pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan])
@@ -142,7 +143,8 @@ def test_the_three_cores_give_identical_gae_losses_and_adamw_steps():
             module.clipped_value_loss(batch.obs, batch.value_old, batch.ret, cfg.clip_eps),
             module.adamw_update(grads, module.adamw_init(params), params, lrs, mask, cfg),
         ))
-    chex.assert_trees_all_equal(results[0], results[1], results[2])
+    # Each module has its own AdamState class, so compare the leaves.
+    chex.assert_trees_all_equal(*[jax.tree_util.tree_leaves(r) for r in results])
 
 
 @pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan])

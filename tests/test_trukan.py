@@ -11,6 +11,7 @@ import optax
 import pytest
 from scipy.interpolate import make_lsq_spline
 
+import common
 import rpo_trukan as R
 
 CFG = R.Config(task="stand").resolved()
@@ -208,9 +209,9 @@ def constant_actor(cfg, mean, raw_std):
 def test_rpo_loss_against_hand_computed_values(perturb):
     cfg = dataclasses.replace(CFG, perturb=perturb, zeta=0.5, ent_coef=0.01, vf_coef=0.5,
                               layer_norm=False)
-    actor = constant_actor(cfg, 0.2, 0.0)  # mu = 0.2, sigma = softplus(0) + 1e-3
+    actor = constant_actor(cfg, 0.2, 0.0)  # mu = 0.2, sigma = 1e-3 + (1 - 1e-3) sigmoid(0)
     critic = jax.tree_util.tree_map(jnp.zeros_like, R.init_network(jax.random.PRNGKey(1), 2, 1, 3, cfg))
-    sigma = np.log(2.0) + 1e-3
+    sigma = 1e-3 + (1 - 1e-3) * 0.5
     action = np.array([[0.5], [-0.4]])
     logp_old = np.array([-1.0, -0.5])
     adv = np.array([1.0, 3.0])
@@ -268,3 +269,22 @@ def test_end_to_end_on_humanoid_stand_writes_finite_metrics_and_a_checkpoint(tmp
     assert (run_dir / "learning_curve.png").stat().st_size > 0
     config = json.loads((run_dir / "config.json").read_text())
     assert config["model"] == "TruKAN-Fixed" and config["hidden"] == 39
+
+
+def test_learns_cartpole_swingup_well_above_a_random_policy(tmp_path):
+    # Measured on the CPU: uniform random actions score about 25 on CartpoleSwingup (64
+    # episodes: 25.2 +- 18.3); this run reaches about 130 (seed 0), 73 and 143 (seeds 1, 2).
+    cfg = R.Config(task="CartpoleSwingup", num_envs=256, num_eval_envs=16, unroll_length=16,
+                   num_minibatches=8, accumulate=1, update_epochs=4, hidden=16,
+                   learning_rate=1e-3, total_steps=400_000, eval_every=200_000,
+                   run_dir=str(tmp_path / "run"))
+    _, run_dir = R.train(cfg)
+    trained = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[-1])
+    env = common.make_env("CartpoleSwingup", num_envs=64)
+    random_policy = lambda _, obs, key: jax.random.uniform(  # noqa: E731
+        key, (obs.shape[0], 1), minval=-1.0, maxval=1.0)
+    random_return = float(common.make_evaluator(env, random_policy)(None, jax.random.PRNGKey(0))[
+        "eval_return_mean"])
+    assert 10 < random_return < 40
+    assert trained["eval_return_mean"] > 2 * random_return, (trained["eval_return_mean"],
+                                                             random_return)
