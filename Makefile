@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 NOW := $(shell date +%Y%m%d-%H%M%S)
 
-.PHONY: install test run plot bench clean
+.PHONY: install test run plot bench reproduce clean
 
 install: $(STAMP)
 
@@ -29,6 +29,20 @@ RUNS ?= $(wildcard runs/*)
 OUT ?= fig.png
 plot: install
 	$(BIN)/python common.py plot $(RUNS) -o $(OUT)
+
+bench: install
+	$(BIN)/python bench.py --trainers --brax --out bench.json
+
+# The paper's grid, 5 seeds per program; rerunning resumes unfinished runs from their checkpoints.
+GRID = "trukan-fixed rpo_trukan.py" "trukan-learnable rpo_trukan.py --learnable-knots" \
+       "kan rpo_kan.py" "sinekan rpo_sinekan.py"
+reproduce: install
+	for task in walk stand run; do for model in $(GRID); do \
+	  set -- $$model; dir=results/$$1-$$task; shift; \
+	  if [ -f $$dir/checkpoint.npz ]; then $(BIN)/python $$1 --resume $$dir || exit 1; \
+	  else $(BIN)/python "$$@" --task $$task --num-seeds 5 --run-dir $$dir || exit 1; fi; \
+	done; done
+	$(BIN)/python common.py plot results/* -o docs/figure2.png
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -2,7 +2,7 @@
 
     python bench.py                      # GPU size: HumanoidWalk, 4096 envs
     python bench.py --tiny               # CPU smoke size
-    python bench.py --trainers           # also compile and time the four trainers
+    python bench.py --trainers --brax    # also time the four trainers and Brax PPO
 
 Prints one table and writes it as JSON (--out).
 """
@@ -115,6 +115,63 @@ def trainer_throughput(task: str, num_envs: int, unroll: int) -> dict:
     return results
 
 
+def brax_ppo_throughput(task: str, num_envs: int, tiny: bool) -> dict:
+    """Playground's own Brax PPO (its DM Control config) at the same env count, for reference."""
+    if not hasattr(jax, "device_put_replicated"):  # removed in JAX 0.10; brax 0.14.2 calls it
+        jax.device_put_replicated = lambda tree, devices: jax.tree_util.tree_map(
+            lambda x: jnp.stack([x] * len(devices)), tree)
+    from brax.training.agents.ppo import train as ppo
+    from mujoco_playground import registry, wrapper
+    from mujoco_playground.config import dm_control_suite_params
+
+    name = common.resolve_task(task)
+    config = dm_control_suite_params.brax_ppo_config(name, "jax")
+    if tiny:
+        config.batch_size, config.num_minibatches = num_envs, 4
+    steps_per_update = config.batch_size * config.unroll_length * config.num_minibatches
+    config.num_envs = num_envs
+    config.num_timesteps = 3 * steps_per_update
+    config.num_evals = 4
+    kwargs = {k: v for k, v in config.items() if k != "network_factory"}
+    times, sps = [time.time()], []
+
+    def progress(_, metrics):
+        times.append(time.time())
+        if "training/sps" in metrics:
+            sps.append(float(metrics["training/sps"]))
+
+    ppo.train(environment=registry.load(name, config_overrides={"impl": "jax"}),
+              wrap_env_fn=wrapper.wrap_for_brax_training, progress_fn=progress, **kwargs)
+    return {"sps": statistics.median(sps), "compile_s": times[1] - times[0],
+            "unroll": config.unroll_length, "updates_per_batch": config.num_updates_per_batch}
+
+
+def print_table(report: dict) -> None:
+    env_sps = report["env_only"]["sps"]
+    brax_sps = report.get("brax_ppo", {}).get("sps")
+    rows = [("env only (as training)", report["env_only"], None),
+            ("env only (lockstep)", report["env_only_lockstep"], None)]
+    if brax_sps:
+        rows.append(("Brax PPO", report["brax_ppo"], None))
+    rows += [(name, row, report["network"][name]) for name, row in report.get("trainers", {}).items()]
+    rows += [(name + " (net only)", None, net) for name, net in report["network"].items()
+             if name not in report.get("trainers", {})]
+    print(f"{report['device']}, {common.resolve_task(report['task'])}, {report['num_envs']} envs")
+    print(f"{'what':<30}{'steps/s':>11}{'x env':>7}{'x Brax':>8}{'compile s':>10}{'net ms':>8}"
+          f"{'params':>8}")
+    for name, speed, net in rows:
+        cells = [f"{name:<30}"]
+        if speed:
+            cells += [f"{speed['sps']:>11,.0f}", f"{speed['sps'] / env_sps:>7.2f}",
+                      f"{speed['sps'] / brax_sps:>8.2f}" if brax_sps else f"{'-':>8}",
+                      f"{speed['compile_s']:>10.1f}"]
+        else:
+            cells += [f"{'':>11}{'':>7}{'':>8}{'':>10}"]
+        if net:
+            cells += [f"{net['ms']:>8.2f}", f"{net['params']:>8,}"]
+        print("".join(cells))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="walk")
@@ -123,6 +180,7 @@ def main(argv=None) -> int:
     parser.add_argument("--net-batch", type=int, default=4096 * 32)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--trainers", action="store_true", help="also time the four trainers")
+    parser.add_argument("--brax", action="store_true", help="also time Playground's Brax PPO")
     parser.add_argument("--tiny", action="store_true", help="CPU smoke size (8 envs, batch 256)")
     parser.add_argument("--out", default="bench.json")
     args = parser.parse_args(argv)
@@ -136,23 +194,12 @@ def main(argv=None) -> int:
               "network": network_cost(args.net_batch, args.repeats)}
     if args.trainers:
         report["trainers"] = trainer_throughput(args.task, args.num_envs, args.unroll)
+    if args.brax:
+        report["brax_ppo"] = brax_ppo_throughput(args.task, args.num_envs, args.tiny)
     with open(args.out, "w") as f:
         json.dump(report, f, indent=2)
 
-    env_sps = report["env_only"]["sps"]
-    print(f"{device}, {common.resolve_task(args.task)}, {args.num_envs} envs")
-    print(f"{'what':<28}{'steps/s':>12}{'x env-only':>12}{'compile s':>11}{'net ms':>9}{'params':>9}")
-    print(f"{'env only (as training)':<28}{env_sps:>12,.0f}{1.0:>12.2f}"
-          f"{report['env_only']['compile_s']:>11.1f}")
-    lockstep = report["env_only_lockstep"]
-    print(f"{'env only (lockstep)':<28}{lockstep['sps']:>12,.0f}{lockstep['sps'] / env_sps:>12.2f}"
-          f"{lockstep['compile_s']:>11.1f}")
-    for name, row in report.get("trainers", {}).items():
-        print(f"{name:<28}{row['sps']:>12,.0f}{row['sps'] / env_sps:>12.2f}{row['compile_s']:>11.1f}"
-              f"{report['network'][name]['ms']:>9.2f}{report['network'][name]['params']:>9,}")
-    for name, row in report["network"].items():
-        if name not in report.get("trainers", {}):
-            print(f"{name + ' (net only)':<28}{'':>12}{'':>12}{'':>11}{row['ms']:>9.2f}{row['params']:>9,}")
+    print_table(report)
     return 0
 
 

@@ -104,9 +104,8 @@ class VecEnv:
     def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
         with _physics_precision():
             inner = jax.vmap(self.env.step)(state.inner, action)
-        reward = jnp.where(jnp.isfinite(inner.reward), inner.reward, 0.0)
+        reward, terminated = _reward_and_termination(inner)
         final_obs = _finite(inner.obs)
-        terminated = (inner.done > 0) | ~jnp.isfinite(inner.reward)
         t = state.t + 1
         truncated = (t >= self.episode_length) & ~terminated
         done = terminated | truncated
@@ -165,6 +164,13 @@ def _finite(x: jax.Array) -> jax.Array:
     return jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
 
 
+def _reward_and_termination(inner: Any) -> tuple[jax.Array, jax.Array]:
+    # A NaN reward (NaN physics, mujoco_playground #240) must not reach the critic: it is
+    # zeroed and the episode ends there, as it does when the env flags NaN physics as done.
+    finite = jnp.isfinite(inner.reward)
+    return jnp.where(finite, inner.reward, 0.0), (inner.done > 0) | ~finite
+
+
 def _where_tree(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
     def select(a, b):
         return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
@@ -199,10 +205,10 @@ def make_evaluator(env: VecEnv, policy_fn: PolicyFn) -> Callable[[Any, jax.Array
             action = policy_fn(params, _finite(inner.obs), step_key)
             with _physics_precision():
                 inner = jax.vmap(env.env.step)(inner, action)
-            reward = jnp.where(jnp.isfinite(inner.reward), inner.reward, 0.0)
+            reward, terminated = _reward_and_termination(inner)
             totals = totals + jnp.where(alive, reward, 0.0)
             lengths = lengths + alive
-            alive = alive & (inner.done <= 0) & jnp.isfinite(inner.reward)
+            alive = alive & ~terminated
             return (inner, alive, totals, lengths), None
 
         step_keys = jax.random.split(key, env.episode_length)

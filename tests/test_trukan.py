@@ -254,8 +254,7 @@ def test_end_to_end_on_humanoid_stand_writes_finite_metrics_and_a_checkpoint(tmp
     cfg = R.Config(task="stand", num_envs=8, num_eval_envs=2, unroll_length=8,
                    num_minibatches=4, accumulate=2, update_epochs=1, eval_every=64,
                    total_steps=128, run_dir=str(tmp_path / "run"))
-    trainer = R.make_train(cfg)
-    initial = trainer.init(jax.random.PRNGKey(cfg.seed))
+    initial = R.init_runners(R.make_train(cfg))
     runner, run_dir = R.train(cfg)
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["env_steps"] for r in records] == [64, 128]
