@@ -186,19 +186,25 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.tiny:
         args.num_envs, args.net_batch, args.repeats, args.unroll = 8, 256, 2, 4
-    device = jax.devices()[0].device_kind
-    report = {"device": device, "task": args.task, "num_envs": args.num_envs,
-              "env_only": env_only(args.task, args.num_envs, args.unroll, args.repeats, True),
-              "env_only_lockstep": env_only(args.task, args.num_envs, args.unroll, args.repeats,
-                                            False),
-              "network": network_cost(args.net_batch, args.repeats)}
+    report = {"device": jax.devices()[0].device_kind, "task": args.task,
+              "num_envs": args.num_envs}
+    sections = [
+        ("env_only", lambda: env_only(args.task, args.num_envs, args.unroll, args.repeats, True)),
+        ("env_only_lockstep",
+         lambda: env_only(args.task, args.num_envs, args.unroll, args.repeats, False)),
+        ("network", lambda: network_cost(args.net_batch, args.repeats)),
+    ]
     if args.trainers:
-        report["trainers"] = trainer_throughput(args.task, args.num_envs, args.unroll)
+        sections.append(("trainers", lambda: trainer_throughput(args.task, args.num_envs,
+                                                                args.unroll)))
     if args.brax:
-        report["brax_ppo"] = brax_ppo_throughput(args.task, args.num_envs, args.tiny)
-    with open(args.out, "w") as f:
-        json.dump(report, f, indent=2)
-
+        sections.append(("brax_ppo", lambda: brax_ppo_throughput(args.task, args.num_envs,
+                                                                 args.tiny)))
+    for name, measure in sections:  # written as it goes, so a cut-off run keeps its part
+        report[name] = measure()
+        print(f"{name}: {json.dumps(report[name])}", flush=True)
+        with open(args.out, "w") as f:
+            json.dump(report, f, indent=2)
     print_table(report)
     return 0
 

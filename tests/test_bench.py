@@ -1,0 +1,18 @@
+"""bench.py runs end to end at its CPU smoke size and writes its table as JSON (no timing asserted)."""
+
+import json
+
+import bench
+
+
+def test_bench_tiny_writes_every_section(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert bench.main(["--tiny", "--task", "CartpoleSwingup", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["env_only"]["sps"] > 0 and report["env_only_lockstep"]["sps"] > 0
+    assert set(report["network"]) == {"TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN",
+                                      "MLP (h=180)"}
+    counts = [row["params"] for row in report["network"].values()]
+    assert max(counts) - min(counts) < 0.05 * max(counts), "networks of comparable size"
+    table = capsys.readouterr().out
+    assert "env only (as training)" in table and "MLP (h=180) (net only)" in table
