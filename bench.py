@@ -103,7 +103,7 @@ def trainer_throughput(task: str, num_envs: int, unroll: int) -> dict:
         cfg = dataclasses.replace(module.Config(task=task, num_envs=num_envs, unroll_length=unroll,
                                                 eval_every=2 * num_envs * unroll), **overrides)
         trainer = module.make_train(cfg)
-        runner = trainer.init(jax.random.PRNGKey(0))
+        runner = jax.jit(trainer.init)(jax.random.PRNGKey(0))
         start = time.time()
         chunk = jax.jit(trainer.train_chunk).lower(runner).compile()
         compile_seconds = time.time() - start

@@ -244,16 +244,20 @@ def create_run_dir(run_dir: str | os.PathLike, config: dict) -> Path:
 def append_metrics(run_dir: str | os.PathLike, record: dict) -> None:
     """Append one JSON object (numbers made plain floats) to RUN_DIR/metrics.jsonl."""
     with open(Path(run_dir) / "metrics.jsonl", "a") as f:
-        f.write(json.dumps({k: plain(v) for k, v in record.items()}) + "\n")
+        f.write(_metrics_line(record))
 
 
 def write_metrics(run_dir: str | os.PathLike, records: list[dict]) -> None:
     """Replace RUN_DIR/metrics.jsonl with these records, atomically (used on resume)."""
     path = Path(run_dir) / "metrics.jsonl"
-    lines = "".join(json.dumps({k: plain(v) for k, v in r.items()}) + "\n" for r in records)
+    lines = "".join(_metrics_line(r) for r in records)
     tmp = path.with_suffix(".jsonl.tmp")
     tmp.write_text(lines)
     os.replace(tmp, path)
+
+
+def _metrics_line(record: dict) -> str:
+    return json.dumps({k: plain(v) for k, v in record.items()}) + "\n"
 
 
 def read_metrics(run_dir: str | os.PathLike) -> list[dict]:

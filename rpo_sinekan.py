@@ -107,8 +107,9 @@ class Config:
 def validate(cfg: Config) -> None:
     """Raise ValueError with one clear sentence for a configuration that cannot run."""
     common.resolve_task(cfg.task)
-    for name in ("num_seeds", "total_steps", "num_envs", "num_eval_envs", "eval_every", "unroll_length",
-                 "num_minibatches", "accumulate", "update_epochs", "episode_length"):
+    for name in ("num_seeds", "total_steps", "num_envs", "num_eval_envs", "eval_every",
+                 "unroll_length", "num_minibatches", "accumulate", "update_epochs",
+                 "episode_length"):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
     if cfg.batch_size % cfg.num_minibatches:
@@ -575,11 +576,12 @@ def check_finite(metrics: dict, runner: RunnerState, env_steps: int, run_dir: Pa
                                  f"{env_steps:,}; the last good checkpoint is kept in {run_dir}")
 
 
-def run_config(cfg: Config, trainer: Trainer, runner: RunnerState) -> dict:
+def run_config(cfg: Config, trainer: Trainer) -> dict:
     """What config.json records: every flag plus the derived model, width and counts."""
+    policy, value = network_sizes(trainer.env.obs_size, trainer.env.action_size, trainer.hidden,
+                                  cfg)
     return {**dataclasses.asdict(cfg), "model": model_name(cfg), "hidden": trainer.hidden,
-            "policy_params": count_params(runner.params["actor"]),
-            "value_params": count_params(runner.params["critic"])}
+            "policy_params": policy, "value_params": value}
 
 
 # Flags that may differ when a run is resumed: where it lives and how long it goes on.
@@ -619,20 +621,20 @@ def seed_sharding(cfg: Config, runner: RunnerState) -> tuple[Any, Any]:
     mesh = jax.sharding.Mesh(np.array(devices), ("devices",))
     spec = jax.sharding.PartitionSpec
     replicated = jax.sharding.NamedSharding(mesh, spec())
+    all_replicated = jax.tree_util.tree_map(lambda _: replicated, runner)
     if len(devices) == 1:
-        return jax.tree_util.tree_map(lambda _: replicated, runner), replicated
+        return all_replicated, replicated
     if cfg.num_seeds % len(devices) == 0:
         split = jax.sharding.NamedSharding(mesh, spec("devices"))
         return jax.tree_util.tree_map(lambda _: split, runner), replicated
     if cfg.num_seeds == 1 and cfg.num_envs % len(devices) == 0:
         by_env = jax.sharding.NamedSharding(mesh, spec(None, "devices"))
-        env_leaf = lambda x: by_env if x.ndim >= 2 and x.shape[1] == cfg.num_envs else replicated  # noqa: E731
-        return runner._replace(env_state=jax.tree_util.tree_map(env_leaf, runner.env_state),
-                               obs=env_leaf(runner.obs),
-                               **{name: jax.tree_util.tree_map(lambda _: replicated,
-                                                               getattr(runner, name))
-                                  for name in ("params", "opt_state", "obs_stats", "key")}
-                               ), replicated
+
+        def env_leaf(x):  # (seed, env, ...) leaves are split on the env axis
+            return by_env if x.ndim >= 2 and x.shape[1] == cfg.num_envs else replicated
+
+        return all_replicated._replace(env_state=jax.tree_util.tree_map(env_leaf, runner.env_state),
+                                       obs=env_leaf(runner.obs)), replicated
     raise ValueError(f"--num-seeds {cfg.num_seeds} and --num-envs {cfg.num_envs} cannot be "
                      f"split over {len(devices)} devices")
 
@@ -655,7 +657,7 @@ def train(cfg: Config, resume: bool = False) -> tuple[RunnerState, Path]:
     cfg = trainer.cfg
     seeds = [cfg.seed + s for s in range(cfg.num_seeds)]
     runner = init_runners(trainer)
-    config = run_config(cfg, trainer, jax.tree_util.tree_map(lambda x: x[0], runner))
+    config = run_config(cfg, trainer)
     history: list[dict] = []
     if resume:
         run_dir = Path(cfg.run_dir)
@@ -687,7 +689,8 @@ def train(cfg: Config, resume: bool = False) -> tuple[RunnerState, Path]:
     compile_seconds = time.time() - start
     print(f"compiled in {compile_seconds:.1f}s")
 
-    progress = common.Progress(total * cfg.num_seeds, start_step=done_chunks * steps_per_chunk * cfg.num_seeds)
+    progress = common.Progress(total * cfg.num_seeds,
+                               start_step=done_chunks * steps_per_chunk * cfg.num_seeds)
     for chunk in range(done_chunks, cfg.num_chunks):
         runner, metrics = train_chunk(runner)
         env_steps = (chunk + 1) * steps_per_chunk
