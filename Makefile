@@ -34,6 +34,7 @@ bench: install
 	$(BIN)/python bench.py --trainers --brax --out bench.json
 
 # The paper's grid, 5 seeds per program; rerunning resumes unfinished runs from their checkpoints.
+# Then Playground's Brax PPO on HumanoidWalk at the same step budget (one sitting, no resume).
 GRID = "trukan-fixed rpo_trukan.py" "trukan-learnable rpo_trukan.py --learnable-knots" \
        "kan rpo_kan.py" "sinekan rpo_sinekan.py"
 reproduce: install
@@ -42,7 +43,10 @@ reproduce: install
 	  if [ -f $$dir/checkpoint.npz ]; then $(BIN)/python $$1 --resume $$dir || exit 1; \
 	  else $(BIN)/python "$$@" --task $$task --num-seeds 5 --run-dir $$dir || exit 1; fi; \
 	done; done
+	[ -f results/brax_ppo-walk/metrics.jsonl ] || \
+	  $(BIN)/python brax_ppo.py --task walk --run-dir results/brax_ppo-walk
 	$(BIN)/python common.py plot results/* -o docs/figure2.png
+	$(BIN)/python common.py table results/*
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import statistics
 import sys
@@ -19,6 +20,7 @@ import time
 import jax
 import jax.numpy as jnp
 
+import brax_ppo
 import common
 import rpo_kan
 import rpo_sinekan
@@ -96,43 +98,49 @@ def network_cost(batch: int, repeats: int) -> dict:
     return results
 
 
-def trainer_throughput(task: str, num_envs: int, unroll: int) -> dict:
-    """Steps/s of each trainer over two chunks of two iterations, after compiling."""
-    results = {}
-    for name, (module, overrides) in MODELS.items():
-        cfg = dataclasses.replace(module.Config(task=task, num_envs=num_envs, unroll_length=unroll,
-                                                eval_every=2 * num_envs * unroll), **overrides)
-        trainer = module.make_train(cfg)
-        runner = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-        start = time.time()
-        chunk = jax.jit(trainer.train_chunk).lower(runner).compile()
-        compile_seconds = time.time() - start
-        runner, _ = jax.block_until_ready(chunk(runner))
-        start = time.time()
-        runner, _ = jax.block_until_ready(chunk(chunk(runner)[0]))
-        results[name] = {"sps": 4 * cfg.batch_size / (time.time() - start),
-                         "compile_s": compile_seconds}
-    return results
+def trainer_throughput(name: str, task: str, num_envs: int, unroll: int) -> dict:
+    """Steps/s of one trainer at paper settings over two chunks of two iterations (no eval)."""
+    module, overrides = MODELS[name]
+    cfg = dataclasses.replace(module.Config(task=task, num_envs=num_envs, unroll_length=unroll,
+                                            eval_every=2 * num_envs * unroll), **overrides)
+    trainer = module.make_train(cfg)
+    runner = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    start = time.time()
+    chunk = jax.jit(trainer.train_chunk).lower(runner).compile()
+    compile_seconds = time.time() - start
+    runner, _ = jax.block_until_ready(chunk(runner))
+    start = time.time()
+    runner, _ = jax.block_until_ready(chunk(chunk(runner)[0]))
+    return {"sps": 4 * cfg.batch_size / (time.time() - start), "compile_s": compile_seconds}
+
+
+def trainer_phases(task: str, num_envs: int, unroll: int, repeats: int) -> dict:
+    """Where TruKAN-Fixed's time goes: one rollout + GAE, one update (all epochs), one eval."""
+    trainer = rpo_trukan.make_train(rpo_trukan.Config(task=task, num_envs=num_envs,
+                                                      unroll_length=unroll))
+    runner = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(1)
+    _, collect_s = timed(trainer.collect, runner, repeats=repeats)
+    _, batch, _ = jax.jit(trainer.collect)(runner)
+    _, learn_s = timed(trainer.learn, runner.params, runner.opt_state, batch, key,
+                       repeats=repeats)
+    _, eval_s = timed(trainer.evaluate, runner, key, repeats=1)
+    cfg = trainer.cfg
+    chunk_s = cfg.iterations_per_chunk * (collect_s + learn_s)
+    return {"collect_ms": 1e3 * collect_s, "learn_ms": 1e3 * learn_s, "eval_s": eval_s,
+            "train_sps": cfg.batch_size / (collect_s + learn_s),
+            "eval_share": eval_s / (chunk_s + eval_s),
+            "sps_with_eval": cfg.iterations_per_chunk * cfg.batch_size / (chunk_s + eval_s)}
 
 
 def brax_ppo_throughput(task: str, num_envs: int, tiny: bool) -> dict:
     """Playground's own Brax PPO (its DM Control config) at the same env count, for reference."""
-    if not hasattr(jax, "device_put_replicated"):  # removed in JAX 0.10; brax 0.14.2 calls it
-        jax.device_put_replicated = lambda tree, devices: jax.tree_util.tree_map(
-            lambda x: jnp.stack([x] * len(devices)), tree)
-    from brax.training.agents.ppo import train as ppo
-    from mujoco_playground import registry, wrapper
-    from mujoco_playground.config import dm_control_suite_params
-
-    name = common.resolve_task(task)
-    config = dm_control_suite_params.brax_ppo_config(name, "jax")
+    config = brax_ppo.playground_config(task)
     if tiny:
         config.batch_size, config.num_minibatches = num_envs, 4
-    steps_per_update = config.batch_size * config.unroll_length * config.num_minibatches
     config.num_envs = num_envs
-    config.num_timesteps = 3 * steps_per_update
+    config.num_timesteps = 3 * brax_ppo.steps_per_update(config)
     config.num_evals = 4
-    kwargs = {k: v for k, v in config.items() if k != "network_factory"}
     times, sps = [time.time()], []
 
     def progress(_, metrics):
@@ -140,8 +148,7 @@ def brax_ppo_throughput(task: str, num_envs: int, tiny: bool) -> dict:
         if "training/sps" in metrics:
             sps.append(float(metrics["training/sps"]))
 
-    ppo.train(environment=registry.load(name, config_overrides={"impl": "jax"}),
-              wrap_env_fn=wrapper.wrap_for_brax_training, progress_fn=progress, **kwargs)
+    brax_ppo.run(task, config, progress)
     return {"sps": statistics.median(sps), "compile_s": times[1] - times[0],
             "unroll": config.unroll_length, "updates_per_batch": config.num_updates_per_batch}
 
@@ -149,8 +156,9 @@ def brax_ppo_throughput(task: str, num_envs: int, tiny: bool) -> dict:
 def print_table(report: dict) -> None:
     env_sps = report["env_only"]["sps"]
     brax_sps = report.get("brax_ppo", {}).get("sps")
-    rows = [("env only (as training)", report["env_only"], None),
-            ("env only (lockstep)", report["env_only_lockstep"], None)]
+    rows = [("env only (as training)", report["env_only"], None)]
+    if "env_only_lockstep" in report:
+        rows.append(("env only (lockstep)", report["env_only_lockstep"], None))
     if brax_sps:
         rows.append(("Brax PPO", report["brax_ppo"], None))
     rows += [(name, row, report["network"][name]) for name, row in report.get("trainers", {}).items()]
@@ -170,6 +178,24 @@ def print_table(report: dict) -> None:
         if net:
             cells += [f"{net['ms']:>8.2f}", f"{net['params']:>8,}"]
         print("".join(cells))
+    if "phases" in report:
+        ph = report["phases"]
+        learn_share = ph["learn_ms"] / (ph["collect_ms"] + ph["learn_ms"])
+        print(f"TruKAN-Fixed per batch: rollout + GAE {ph['collect_ms']:.0f} ms, update "
+              f"{ph['learn_ms']:.0f} ms ({100 * learn_share:.0f}% of training); one evaluation "
+              f"{ph['eval_s']:.1f} s = {100 * ph['eval_share']:.0f}% of a chunk's wall time, "
+              f"{ph['sps_with_eval']:,.0f} steps/s with it")
+
+
+def previous_report(path: str, report: dict) -> dict:
+    """The report in `path` when it was measured on the same device, task and size."""
+    try:
+        with open(path) as f:
+            previous = json.load(f)
+    except (OSError, ValueError):
+        return report
+    same = all(previous.get(k) == v for k, v in report.items())
+    return previous if same else report
 
 
 def main(argv=None) -> int:
@@ -183,26 +209,38 @@ def main(argv=None) -> int:
     parser.add_argument("--brax", action="store_true", help="also time Playground's Brax PPO")
     parser.add_argument("--tiny", action="store_true", help="CPU smoke size (8 envs, batch 256)")
     parser.add_argument("--out", default="bench.json")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the sections already in --out (same device, task and size)")
     args = parser.parse_args(argv)
     if args.tiny:
         args.num_envs, args.net_batch, args.repeats, args.unroll = 8, 256, 2, 4
     report = {"device": jax.devices()[0].device_kind, "task": args.task,
-              "num_envs": args.num_envs}
-    sections = [
-        ("env_only", lambda: env_only(args.task, args.num_envs, args.unroll, args.repeats, True)),
-        ("env_only_lockstep",
-         lambda: env_only(args.task, args.num_envs, args.unroll, args.repeats, False)),
-        ("network", lambda: network_cost(args.net_batch, args.repeats)),
-    ]
-    if args.trainers:
-        sections.append(("trainers", lambda: trainer_throughput(args.task, args.num_envs,
-                                                                args.unroll)))
+              "num_envs": args.num_envs, "unroll": args.unroll}
+    report = previous_report(args.out, report) if args.resume else report
+    sections = {  # the table's core first, so a run cut short keeps the most
+        "env_only": lambda: env_only(args.task, args.num_envs, args.unroll, args.repeats, True),
+        "network": lambda: network_cost(args.net_batch, args.repeats),
+    }
+    trainers = {f"trainers/{name}": functools.partial(
+        trainer_throughput, name, args.task, args.num_envs, args.unroll) for name in MODELS}
+    if args.trainers:  # TruKAN-Fixed against Brax PPO first, then the other models
+        sections["trainers/TruKAN-Fixed"] = trainers.pop("trainers/TruKAN-Fixed")
     if args.brax:
-        sections.append(("brax_ppo", lambda: brax_ppo_throughput(args.task, args.num_envs,
-                                                                 args.tiny)))
-    for name, measure in sections:  # written as it goes, so a cut-off run keeps its part
-        report[name] = measure()
-        print(f"{name}: {json.dumps(report[name])}", flush=True)
+        sections["brax_ppo"] = lambda: brax_ppo_throughput(args.task, args.num_envs, args.tiny)
+    if args.trainers:
+        sections.update(trainers)
+        sections["phases"] = lambda: trainer_phases(args.task, args.num_envs, args.unroll,
+                                                    args.repeats)
+    sections["env_only_lockstep"] = lambda: env_only(args.task, args.num_envs, args.unroll,
+                                                     args.repeats, False)
+    for name, measure in sections.items():  # written as it goes, so a cut-off run keeps its part
+        group, _, leaf = name.rpartition("/")
+        into = report.setdefault(group, {}) if group else report
+        if leaf in into:
+            print(f"{name}: kept from {args.out}")
+            continue
+        into[leaf] = measure()
+        print(f"{name}: {json.dumps(into[leaf])}", flush=True)
         with open(args.out, "w") as f:
             json.dump(report, f, indent=2)
     print_table(report)

@@ -5,6 +5,7 @@ Playground env with auto-reset and termination/truncation flags, a jitted evalua
 directories and logging, atomic checkpoints, and the Figure-2-style plot.
 
     python common.py plot runs/a runs/b -o fig.png
+    python common.py table runs/a runs/b
 """
 
 from __future__ import annotations
@@ -151,6 +152,12 @@ def make_env(task: str, num_envs: int, impl: str = "jax",
         raise ValueError(f"num_envs must be positive, got {num_envs}")
     name = resolve_task(task)
     env = registry.load(name, config_overrides={"impl": impl})
+    if jax.process_count() > 1:
+        # mjx.put_model puts the model on jax.devices()[0], which on every process but 0 is
+        # another host's device (--distributed): put it on this host's own device instead.
+        from mujoco import mjx
+
+        env._mjx_model = mjx.put_model(env.mj_model, impl=impl, device=jax.local_devices()[0])
     return VecEnv(name=name, env=env, num_envs=num_envs, episode_length=episode_length)
 
 
@@ -305,6 +312,53 @@ def format_seconds(seconds: float) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
+# Several hosts
+# ---------------------------------------------------------------------------------------------
+
+
+def init_distributed() -> None:
+    """Join a multi-host run: `jax.distributed.initialize()` (the --distributed flag).
+
+    On SLURM, Open MPI, Kubernetes or Cloud TPU the cluster is detected; by hand, set
+    JAX_COORDINATOR_ADDRESS (host:port of process 0), JAX_NUM_PROCESSES and JAX_PROCESS_ID
+    on every host. CPU processes talk through gloo (the tests run two on one machine).
+    """
+    count, index = os.environ.get("JAX_NUM_PROCESSES"), os.environ.get("JAX_PROCESS_ID")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(num_processes=int(count) if count else None,
+                               process_id=int(index) if index else None)
+    # Arrays made without a device (the env's model, the inits) must stay on this host.
+    jax.config.update("jax_default_device", jax.local_devices()[0])
+
+
+def is_main_process() -> bool:
+    """Only process 0 writes files and console lines; every process computes."""
+    return jax.process_index() == 0
+
+
+def put_global(tree: Any, shardings: Any) -> Any:
+    """device_put that also works across hosts: every process holds the same full host
+    values and hands each of its own devices its shard."""
+    if jax.process_count() == 1:
+        return jax.device_put(tree, shardings)
+
+    def put(x, sharding):
+        host = np.asarray(x)
+        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree_util.tree_map(put, tree, shardings)
+
+
+def fetch(tree: Any) -> Any:
+    """The full value of every leaf as numpy, in every process (an all-gather across hosts)."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
+# ---------------------------------------------------------------------------------------------
 # Checkpoints
 # ---------------------------------------------------------------------------------------------
 
@@ -422,6 +476,20 @@ def plot_runs(run_dirs: list[str], out: str | os.PathLike) -> None:
     plt.close(fig)
 
 
+def results_table(run_dirs: list[str]) -> str:
+    """Markdown table per task and model: return at the last eval (mean over seeds), peak of
+    the seed-mean curve, seeds, steps reached (at which every seed has an eval)."""
+    lines = ["| task | model | last eval return | peak return | seeds | steps reached |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    curves = load_curves(run_dirs)
+    for task, model in sorted(curves, key=lambda k: (_task_order(k[0]), k[1])):
+        steps, mean, low, high = aggregate(curves[(task, model)])
+        spread = f" ({low[-1]:.1f} - {high[-1]:.1f})" if len(curves[(task, model)]) > 1 else ""
+        lines.append(f"| {HUMANOID_TASKS.get(task, task)} | {model} | {mean[-1]:.1f}{spread} | "
+                     f"{mean.max():.1f} | {len(curves[(task, model)])} | {steps[-1] / 1e6:.1f}M |")
+    return "\n".join(lines)
+
+
 def _task_order(task: str):
     order = list(HUMANOID_TASKS)
     return (order.index(task) if task in order else len(order), task)
@@ -433,8 +501,13 @@ def main(argv: list[str] | None = None) -> int:
     plot = commands.add_parser("plot", help="eval return vs env steps from run directories")
     plot.add_argument("run_dirs", nargs="+", help="run directories with config.json and metrics.jsonl")
     plot.add_argument("-o", "--out", default="fig.png", help="output PNG (default fig.png)")
+    table = commands.add_parser("table", help="markdown table of last and peak eval return")
+    table.add_argument("run_dirs", nargs="+", help="run directories with config.json and metrics.jsonl")
     args = parser.parse_args(argv)
     try:
+        if args.command == "table":
+            print(results_table(args.run_dirs))
+            return 0
         plot_runs(args.run_dirs, args.out)
     except (FileNotFoundError, KeyError, json.JSONDecodeError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -56,6 +56,9 @@ class Config:
     update_epochs: int = _flag(4, "passes over each collected batch")
     gamma: float = _flag(0.97, "discount")
     gae_lambda: float = _flag(0.95, "GAE lambda")
+    normalize_rewards: bool = _flag(True, "divide rewards by the running std of the discounted "
+                                          "return (CleanRL's NormalizeReward), so the value "
+                                          "clip is in units of the return's spread")
     clip_eps: float = _flag(0.2, "PPO ratio clip and value clip")
     vf_coef: float = _flag(0.5, "value loss weight")
     ent_coef: float | None = _flag(None, "entropy bonus (task default 3e-3/2e-3/2e-3)")
@@ -278,6 +281,24 @@ def normalize_obs(stats: ObsStats, obs: jax.Array) -> jax.Array:
     return jnp.clip((obs - stats.mean) * jax.lax.rsqrt(var + 1e-8), -10.0, 10.0)
 
 
+def scale_rewards(stats: ObsStats, discounted: jax.Array, rewards: jax.Array,
+                  done: jax.Array, gamma: float):
+    """CleanRL's NormalizeReward on a (T, N) rollout: rewards / std of the discounted return.
+
+    discounted (N,) carries each env's running discounted return across rollouts (restarted
+    where an episode ends); returns (stats, discounted, scaled rewards).
+    """
+    def accumulate(running, step):
+        reward, cut = step
+        running = gamma * running + reward
+        return jnp.where(cut, 0.0, running), running
+
+    discounted, returns = jax.lax.scan(accumulate, discounted, (rewards, done))
+    stats = update_obs_stats(stats, returns[..., None])
+    std = jnp.sqrt(stats.m2[0] / jnp.maximum(stats.count, 1) + 1e-8)
+    return stats, discounted, rewards / std
+
+
 def policy_mean_std(actor: dict, obs: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
     # A bounded std: actions are clipped to [-1, 1], so a wider Gaussian costs the policy
     # nothing while the entropy bonus pays for it, and an unbounded std grows without end
@@ -432,6 +453,8 @@ class RunnerState(NamedTuple):
     params: dict  # {"actor": ..., "critic": ...}
     opt_state: AdamState
     obs_stats: ObsStats
+    reward_stats: ObsStats  # of the discounted return, for scale_rewards
+    discounted_return: jax.Array  # (N,)
     env_state: common.EnvState
     obs: jax.Array  # (N, obs) raw observation to act on next
     key: jax.Array
@@ -456,6 +479,8 @@ class Trainer(NamedTuple):
     env: common.VecEnv
     hidden: int
     init: Callable[[jax.Array], RunnerState]
+    collect: Callable[[RunnerState], tuple[RunnerState, Batch, dict]]
+    learn: Callable[[dict, AdamState, Batch, jax.Array], tuple[dict, AdamState, dict]]
     train_chunk: Callable[[RunnerState], tuple[RunnerState, dict]]
     evaluate: Callable[[RunnerState, jax.Array], dict]
 
@@ -477,6 +502,7 @@ def make_train(cfg: Config) -> Trainer:
         }
         env_state, obs = env.reset(env_key, stagger=True)
         return RunnerState(params, adamw_init(params), init_obs_stats(env.obs_size),
+                           init_obs_stats(1), jnp.zeros(cfg.num_envs),
                            env_state, obs, key)
 
     def env_step(runner: RunnerState, key: jax.Array):
@@ -498,14 +524,13 @@ def make_train(cfg: Config) -> Trainer:
         params, opt_state = carry
         batches, keys = minibatches  # (accumulate, minibatch, ...), (accumulate, 2)
 
-        def accumulate(grad_sum, minibatch):
-            batch, key = minibatch
-            grads, metrics = jax.grad(rpo_loss, has_aux=True)(params, batch, key, cfg)
-            return jax.tree_util.tree_map(jnp.add, grad_sum, grads), metrics
+        def accumulated_loss(params):
+            # The accumulated minibatches side by side (vmap) and one backward pass: the same
+            # gradient as summing them one after another, in one wide GPU pass instead of a loop.
+            losses, metrics = jax.vmap(lambda b, k: rpo_loss(params, b, k, cfg))(batches, keys)
+            return losses.mean(), metrics
 
-        zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
-        grad_sum, metrics = jax.lax.scan(accumulate, zeros, (batches, keys))
-        grads = jax.tree_util.tree_map(lambda g: g / cfg.accumulate, grad_sum)
+        grads, metrics = jax.grad(accumulated_loss, has_aux=True)(params)
         grads, grad_norm = clip_by_global_norm(grads, cfg.max_grad_norm)
         learning_rates, decay_mask = param_groups(params, cfg)
         params, opt_state = adamw_update(grads, opt_state, params, learning_rates, decay_mask, cfg)
@@ -523,30 +548,43 @@ def make_train(cfg: Config) -> Trainer:
                                                     (shuffled, keys))
         return (batch, params, opt_state), metrics
 
-    def train_iteration(runner: RunnerState, _):
-        key, rollout_key, epoch_key = jax.random.split(runner.key, 3)
+    def collect(runner: RunnerState) -> tuple[RunnerState, Batch, dict]:
+        """Roll out unroll_length steps of every env; GAE turns them into one flat batch."""
+        key, rollout_key = jax.random.split(runner.key)
         runner, traj = jax.lax.scan(env_step, runner,
                                     jax.random.split(rollout_key, cfg.unroll_length))
         stats = runner.obs_stats  # the rollout's statistics, so logp_old stays exact
         obs = normalize_obs(stats, traj.obs)
         next_values = value_fn(runner.params["critic"], normalize_obs(stats, traj.final_obs), cfg)
-        advantages, returns = gae_advantages(traj.reward, traj.value, next_values,
+        rewards = traj.reward
+        if cfg.normalize_rewards:
+            reward_stats, discounted, rewards = scale_rewards(
+                runner.reward_stats, runner.discounted_return, rewards, traj.done, cfg.gamma)
+            runner = runner._replace(reward_stats=reward_stats, discounted_return=discounted)
+        advantages, returns = gae_advantages(rewards, traj.value, next_values,
                                              traj.terminated, traj.done, cfg.gamma,
                                              cfg.gae_lambda)
         batch = Batch(obs, traj.action, traj.logp, traj.value, advantages, returns)
         batch = jax.tree_util.tree_map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
-        (_, params, opt_state), metrics = jax.lax.scan(
-            update_epoch, (batch, runner.params, runner.opt_state),
-            jax.random.split(epoch_key, cfg.update_epochs))
         finished = traj.episode_length > 0
-        metrics = jax.tree_util.tree_map(jnp.mean, metrics)
-        metrics.update(
-            explained_variance=1 - jnp.var(returns - traj.value) / (jnp.var(returns) + 1e-8),
-            episodes=finished.sum(),
-            episode_return_sum=jnp.where(finished, traj.episode_return, 0.0).sum())
-        runner = runner._replace(params=params, opt_state=opt_state, key=key,
-                                 obs_stats=update_obs_stats(stats, traj.obs))
-        return runner, metrics
+        metrics = {
+            "explained_variance": 1 - jnp.var(returns - traj.value) / (jnp.var(returns) + 1e-8),
+            "episodes": finished.sum(),
+            "episode_return_sum": jnp.where(finished, traj.episode_return, 0.0).sum()}
+        runner = runner._replace(key=key, obs_stats=update_obs_stats(stats, traj.obs))
+        return runner, batch, metrics
+
+    def learn(params: dict, opt_state: AdamState, batch: Batch, key: jax.Array):
+        """update_epochs passes of minibatch AdamW steps over one collected batch."""
+        (_, params, opt_state), metrics = jax.lax.scan(
+            update_epoch, (batch, params, opt_state), jax.random.split(key, cfg.update_epochs))
+        return params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics)
+
+    def train_iteration(runner: RunnerState, _):
+        key, learn_key = jax.random.split(runner.key)
+        runner, batch, rollout_metrics = collect(runner._replace(key=key))
+        params, opt_state, metrics = learn(runner.params, runner.opt_state, batch, learn_key)
+        return runner._replace(params=params, opt_state=opt_state), {**metrics, **rollout_metrics}
 
     def train_chunk(runner: RunnerState):
         runner, metrics = jax.lax.scan(train_iteration, runner, None, cfg.iterations_per_chunk)
@@ -567,7 +605,7 @@ def make_train(cfg: Config) -> Trainer:
     def evaluate(runner: RunnerState, key: jax.Array) -> dict:
         return evaluate_policy((runner.params["actor"], runner.obs_stats), key)
 
-    return Trainer(cfg, env, hidden, init, train_chunk, evaluate)
+    return Trainer(cfg, env, hidden, init, collect, learn, train_chunk, evaluate)
 
 
 def all_finite(tree: Any) -> bool:
@@ -660,10 +698,13 @@ def train(cfg: Config, resume: bool = False) -> tuple[RunnerState, Path]:
 
     All seeds run in one jitted program (vmap). With resume, the run continues from
     RUN_DIR/checkpoint.npz (params, optimiser states, normalisers, env states, rngs and
-    metrics so far), so it ends exactly as if uninterrupted.
+    metrics so far), so it ends exactly as if uninterrupted. In a multi-host run every
+    process computes and process 0 alone writes files and console lines.
     """
     trainer = make_train(cfg)
     cfg = trainer.cfg
+    main = common.is_main_process()
+    log = print if main else (lambda *args, **kwargs: None)
     seeds = [cfg.seed + s for s in range(cfg.num_seeds)]
     runner = init_runners(trainer)
     config = run_config(cfg, trainer)
@@ -675,59 +716,73 @@ def train(cfg: Config, resume: bool = False) -> tuple[RunnerState, Path]:
             raise common.CheckpointError(f"checkpoint {run_dir / 'checkpoint.npz'} is from "
                                          f"{meta.get('model')}, not {config['model']}")
         history = meta["metrics"]
-        common.write_metrics(run_dir, history)
-    else:
+        if main:
+            common.write_metrics(run_dir, history)
+    elif main:
         run_dir = common.create_run_dir(cfg.run_dir or default_run_dir(cfg), config)
+    else:
+        run_dir = Path(cfg.run_dir)
     done_chunks = len(history) // cfg.num_seeds
     steps_per_chunk = cfg.iterations_per_chunk * cfg.batch_size
     total = cfg.num_chunks * steps_per_chunk
-    print(f"{config['model']}-RPO on {trainer.env.name}: hidden {trainer.hidden}, policy "
+    log(f"{config['model']}-RPO on {trainer.env.name}: hidden {trainer.hidden}, policy "
           f"{config['policy_params']:,} params, value {config['value_params']:,} params")
-    print(f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs x {cfg.unroll_length} steps per batch; "
+    log(f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs x {cfg.unroll_length} steps per batch; "
           f"{cfg.num_chunks} chunks of {steps_per_chunk:,} steps = {total:,} steps per seed on "
           f"{jax.device_count()} device(s); run dir {run_dir}"
           + (f"; resuming after chunk {done_chunks}" if resume else ""))
 
     sharding, replicated = seed_sharding(cfg, runner)
-    runner = jax.device_put(runner, sharding)
+    runner = common.put_global(runner, sharding)
     eval_keys = jnp.stack([jax.random.PRNGKey(s + 1_000_003) for s in seeds])
+
+    def chunk_eval_keys(chunk: int):
+        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, chunk)
+        return common.put_global(keys, sharding.key)  # laid out like the seeds' own keys
+
     start = time.time()
     train_chunk = jax.jit(jax.vmap(trainer.train_chunk), out_shardings=(sharding, replicated)
                           ).lower(runner).compile()
-    evaluate = jax.jit(jax.vmap(trainer.evaluate)).lower(runner, eval_keys).compile()
+    evaluate = jax.jit(jax.vmap(trainer.evaluate), out_shardings=replicated
+                       ).lower(runner, chunk_eval_keys(0)).compile()
     compile_seconds = time.time() - start
-    print(f"compiled in {compile_seconds:.1f}s")
+    log(f"compiled in {compile_seconds:.1f}s")
 
     progress = common.Progress(total * cfg.num_seeds,
                                start_step=done_chunks * steps_per_chunk * cfg.num_seeds)
     for chunk in range(done_chunks, cfg.num_chunks):
+        chunk_start = time.time()
         runner, metrics = train_chunk(runner)
         env_steps = (chunk + 1) * steps_per_chunk
-        metrics = jax.device_get(metrics)
-        check_finite(metrics, runner, env_steps, run_dir)
-        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, chunk)
-        stats = jax.device_get(evaluate(runner, keys))
+        metrics = common.fetch(metrics)
+        eval_start = time.time()
+        stats = common.fetch(evaluate(runner, chunk_eval_keys(chunk)))
+        timing = {"train_seconds": eval_start - chunk_start, "eval_seconds": time.time() - eval_start}
+        host_runner = common.fetch(runner)
+        check_finite(metrics, host_runner, env_steps, run_dir)
         sps = progress.sps(env_steps * cfg.num_seeds)
         records = [{"seed": seed, "env_steps": env_steps, "wall_time": time.time() - start,
-                    "sps": sps, "compile_seconds": compile_seconds,
+                    "sps": sps, "compile_seconds": compile_seconds, **timing,
                     "learning_rate": cfg.learning_rate,
                     **{k: common.plain(v[s]) for k, v in {**stats, **metrics}.items()}}
                    for s, seed in enumerate(seeds)]
         history.extend(records)
-        common.save_checkpoint(run_dir / "checkpoint.npz", runner,
-                               {"env_steps": env_steps, "model": config["model"],
-                                "config": dataclasses.asdict(cfg), "metrics": history})
-        for record in records:
-            common.append_metrics(run_dir, record)
+        if main:
+            common.save_checkpoint(run_dir / "checkpoint.npz", host_runner,
+                                   {"env_steps": env_steps, "model": config["model"],
+                                    "config": dataclasses.asdict(cfg), "metrics": history})
+            for record in records:
+                common.append_metrics(run_dir, record)
         returns = np.array([r["eval_return_mean"] for r in records])
-        print(progress.line(env_steps * cfg.num_seeds, float(returns.mean()),
-                            float(returns.std())), flush=True)
+        log(progress.line(env_steps * cfg.num_seeds, float(returns.mean()),
+                          float(returns.std())), flush=True)
         if cfg.num_seeds > 1:
             for record in records:
-                print(f"    seed {record['seed']}: eval return {record['eval_return_mean']:.2f}"
+                log(f"    seed {record['seed']}: eval return {record['eval_return_mean']:.2f}"
                       f" ± {record['eval_return_std']:.2f}")
-    common.plot_runs([str(run_dir)], run_dir / "learning_curve.png")
-    print(f"done in {common.format_seconds(time.time() - start)}; wrote {run_dir}")
+    if main:
+        common.plot_runs([str(run_dir)], run_dir / "learning_curve.png")
+    log(f"done in {common.format_seconds(time.time() - start)}; wrote {run_dir}")
     return runner, run_dir
 
 
@@ -745,13 +800,16 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"error: {message} (see --help)\n")
 
 
-def parse_args(argv: list[str] | None = None) -> tuple[Config, dict, str | None]:
-    """(config, the flags given explicitly, --resume RUN_DIR or None)."""
+def parse_args(argv: list[str] | None = None) -> tuple[Config, dict, str | None, bool]:
+    """(config, the flags given explicitly, --resume RUN_DIR or None, --distributed)."""
     argv = sys.argv[1:] if argv is None else argv
     parser = OneLineParser(description=__doc__.split("\n\n")[0],
                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--resume", default=None, metavar="RUN_DIR",
                         help="continue this run from its checkpoint (its saved flags are used)")
+    parser.add_argument("--distributed", action="store_true",
+                        help="multi-host run: jax.distributed.initialize() first (see README); "
+                             "needs --run-dir or --resume on a filesystem every host sees")
     for field in dataclasses.fields(Config):
         flag = "--" + field.name.replace("_", "-")
         kind = {"int": int, "float": float}.get(str(field.type).split(" ")[0], str)
@@ -762,16 +820,21 @@ def parse_args(argv: list[str] | None = None) -> tuple[Config, dict, str | None]
             parser.add_argument(flag, type=kind, default=field.default,
                                 choices=field.metadata.get("choices"), help=field.metadata["help"])
     args = vars(parser.parse_args(argv))
-    resume = args.pop("resume")
+    resume, distributed = args.pop("resume"), args.pop("distributed")
     given = {name for name in args
              if any(a.split("=")[0] in ("--" + name.replace("_", "-"),
                                         "--no-" + name.replace("_", "-")) for a in argv)}
-    return Config(**args), {name: args[name] for name in given}, resume
+    return Config(**args), {name: args[name] for name in given}, resume, distributed
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg, given, resume = parse_args(argv)
+    cfg, given, resume, distributed = parse_args(argv)
     try:
+        if distributed:
+            if not (resume or cfg.run_dir):  # a default name holds each host's own clock
+                raise ValueError("--distributed needs --run-dir (or --resume) on a filesystem "
+                                 "that every host sees")
+            common.init_distributed()
         if resume:
             cfg = resume_config(Path(resume), given)
         validate(cfg)

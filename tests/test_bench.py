@@ -16,3 +16,7 @@ def test_bench_tiny_writes_every_section(tmp_path, capsys):
     assert max(counts) - min(counts) < 0.05 * max(counts), "networks of comparable size"
     table = capsys.readouterr().out
     assert "env only (as training)" in table and "MLP (h=180) (net only)" in table
+    # --resume on the same device, task and size keeps what was measured instead of redoing it
+    assert bench.main(["--tiny", "--task", "CartpoleSwingup", "--out", str(out), "--resume"]) == 0
+    assert json.loads(out.read_text()) == report
+    assert "env_only: kept from" in capsys.readouterr().out

@@ -174,3 +174,19 @@ def test_plot_command_fails_cleanly_on_a_missing_run(tmp_path):
     result = subprocess.run([sys.executable, str(common.__file__), "plot", str(tmp_path / "x"),
                              "-o", str(tmp_path / "f.png")], capture_output=True, text=True)
     assert result.returncode == 2 and "error:" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_table_command_gives_last_and_peak_return_seeds_and_steps(tmp_path):
+    _fake_run(tmp_path / "a", "TruKAN-Fixed", 0, 0.0)
+    _fake_run(tmp_path / "b", "TruKAN-Fixed", 1, 5.0)
+    (tmp_path / "b" / "metrics.jsonl").write_text(  # seed 1 fell back at its last eval
+        (tmp_path / "b" / "metrics.jsonl").read_text().replace('"eval_return_mean": 55.0',
+                                                                '"eval_return_mean": 1.0'))
+    _fake_run(tmp_path / "c", "KAN", 0, 2.0)
+    result = subprocess.run([sys.executable, str(common.__file__), "table",
+                             *(str(tmp_path / n) for n in "abc")], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    rows = result.stdout.strip().splitlines()
+    assert rows[2] == "| HumanoidWalk | KAN | 52.0 | 52.0 | 1 | 5.0M |"
+    # mean curve 12.5, 22.5, 32.5, 42.5, (50 + 1) / 2 = 25.5: peak 42.5, last 25.5 (1.0 - 50.0)
+    assert rows[3] == "| HumanoidWalk | TruKAN-Fixed | 25.5 (1.0 - 50.0) | 42.5 | 2 | 5.0M |"

@@ -204,3 +204,43 @@ def test_envs_sharded_over_four_devices_match_the_single_device_run(tmp_path):
     assert R.main(TWO_CHUNKS + ["--run-dir", str(tmp_path / "single")]) == 0
     _run_on_four_cpu_devices(TWO_CHUNKS, tmp_path / "sharded")
     _same(_first_chunk(_records(tmp_path / "sharded")), _first_chunk(_records(tmp_path / "single")))
+
+
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_hosts_with_distributed_match_the_single_process_run(tmp_path):
+    """--distributed: two CPU processes (gloo) of one device each, the two seeds split over
+    them, give the single process's metrics on two local devices (same sharding)."""
+    args = [sys.executable, str(ROOT / "rpo_trukan.py"), *TWO_CHUNKS, "--num-seeds", "2"]
+    cpu = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    port = _free_port()
+    hosts = [subprocess.Popen(args + ["--distributed", "--run-dir", str(tmp_path / "multi")],
+                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env={**cpu, "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
+                                   "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": str(i),
+                                   "XLA_FLAGS": "--xla_force_host_platform_device_count=1"})
+             for i in range(2)]
+    outputs = [host.communicate(timeout=600) for host in hosts]
+    assert [host.returncode for host in hosts] == [0, 0], outputs[0][1][-2000:]
+    assert "on 2 device(s)" in outputs[0][0] and "eval return" in outputs[0][0]
+    assert "RPO on" not in outputs[1][0] and "eval return" not in outputs[1][0], \
+        "process 0 alone prints (gloo's own lines aside)"
+    single = subprocess.run(args + ["--run-dir", str(tmp_path / "single")], cwd=ROOT,
+                            capture_output=True, text=True,
+                            env={**cpu, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    assert single.returncode == 0, single.stderr[-2000:]
+    _same(_records(tmp_path / "multi"), _records(tmp_path / "single"))
+    like = R.init_runners(R.make_train(R.parse_args(TWO_CHUNKS + ["--num-seeds", "2"])[0]))
+    chex.assert_trees_all_close(common_load(tmp_path / "multi", like).params,
+                                common_load(tmp_path / "single", like).params, rtol=1e-5, atol=1e-6)
+
+
+def test_distributed_without_a_run_dir_is_refused(capsys):
+    assert R.main(SMALL + ["--distributed"]) == 2
+    assert "--distributed needs --run-dir" in _error_line(capsys)

@@ -272,7 +272,7 @@ def test_end_to_end_on_humanoid_stand_writes_finite_metrics_and_a_checkpoint(tmp
 
 def test_learns_cartpole_swingup_well_above_a_random_policy(tmp_path):
     # Measured on the CPU: uniform random actions score about 25 on CartpoleSwingup (64
-    # episodes: 25.2 +- 18.3); this run reaches about 130 (seed 0), 73 and 143 (seeds 1, 2).
+    # episodes: 25.2 +- 18.3); this run (seed 0) reaches about 100 (seeds 1, 2: 215 and 11).
     cfg = R.Config(task="CartpoleSwingup", num_envs=256, num_eval_envs=16, unroll_length=16,
                    num_minibatches=8, accumulate=1, update_epochs=4, hidden=16,
                    learning_rate=1e-3, total_steps=400_000, eval_every=200_000,

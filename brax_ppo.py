@@ -1,0 +1,90 @@
+"""MuJoCo Playground's own Brax PPO (its DM Control config) on a humanoid: the MLP reference.
+
+    python brax_ppo.py --task walk --total-steps 32000000 --run-dir results/brax_ppo-walk
+
+Writes config.json and metrics.jsonl in the rpo_*.py format, so `python common.py plot` draws
+it beside the KAN runs, and bench.py times it. A reference only: the rpo_*.py files do not use
+brax. Brax PPO cannot resume, so a run must fit in one sitting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+import common
+
+MODEL = "Brax-PPO"
+
+
+def playground_config(task: str):
+    """Playground's brax_ppo_config for this DM Control env with MJX impl='jax'."""
+    from mujoco_playground.config import dm_control_suite_params
+
+    return dm_control_suite_params.brax_ppo_config(common.resolve_task(task), "jax")
+
+
+def steps_per_update(config) -> int:
+    return config.batch_size * config.unroll_length * config.num_minibatches
+
+
+def run(task: str, config, progress_fn, seed: int = 0):
+    """Train Brax PPO with `config`; progress_fn(env_steps, metrics) at every evaluation."""
+    if not hasattr(jax, "device_put_replicated"):  # removed in JAX 0.10; brax 0.14.2 calls it
+        jax.device_put_replicated = lambda tree, devices: jax.tree_util.tree_map(
+            lambda x: jnp.stack([x] * len(devices)), tree)
+    from brax.training.agents.ppo import train as ppo
+    from mujoco_playground import registry, wrapper
+
+    env = registry.load(common.resolve_task(task), config_overrides={"impl": "jax"})
+    kwargs = {k: v for k, v in config.items() if k != "network_factory"}
+    return ppo.train(environment=env, wrap_env_fn=wrapper.wrap_for_brax_training,
+                     progress_fn=progress_fn, seed=seed, **kwargs)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--task", default="walk", help="stand, walk, run or a DM Control name")
+    parser.add_argument("--total-steps", type=int, default=32_000_000)
+    parser.add_argument("--eval-every", type=int, default=2_000_000,
+                        help="env steps between evaluations (rounded to whole PPO updates)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--run-dir", default=None, help="default runs/brax_ppo-<task>-s<seed>-<time>")
+    args = parser.parse_args(argv)
+    try:
+        config = playground_config(args.task)
+        config.num_timesteps = args.total_steps
+        config.num_evals = max(2, round(args.total_steps / args.eval_every) + 1)
+        run_dir = common.create_run_dir(
+            args.run_dir or f"runs/brax_ppo-{args.task}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}",
+            {"model": MODEL, "task": args.task, "seed": args.seed, **config.to_dict()})
+    except (ValueError, FileExistsError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    start = time.time()
+    progress = common.Progress(args.total_steps)
+
+    def log(env_steps, metrics):
+        record = {"seed": args.seed, "env_steps": int(env_steps), "wall_time": time.time() - start,
+                  "sps": float(metrics.get("training/sps", 0.0)),
+                  "eval_return_mean": float(metrics["eval/episode_reward"]),
+                  "eval_return_std": float(metrics.get("eval/episode_reward_std", 0.0))}
+        common.append_metrics(run_dir, record)
+        print(progress.line(int(env_steps), record["eval_return_mean"], record["eval_return_std"]),
+              flush=True)
+
+    print(f"{MODEL} on {common.resolve_task(args.task)}: {config.num_envs} envs, "
+          f"{args.total_steps:,} steps, run dir {run_dir}")
+    run(args.task, config, log, args.seed)
+    common.plot_runs([str(run_dir)], run_dir / "learning_curve.png")
+    print(f"done in {common.format_seconds(time.time() - start)}; wrote {run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
