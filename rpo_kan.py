@@ -726,11 +726,11 @@ def train(cfg: Config, resume: bool = False) -> tuple[RunnerState, Path]:
     steps_per_chunk = cfg.iterations_per_chunk * cfg.batch_size
     total = cfg.num_chunks * steps_per_chunk
     log(f"{config['model']}-RPO on {trainer.env.name}: hidden {trainer.hidden}, policy "
-          f"{config['policy_params']:,} params, value {config['value_params']:,} params")
+        f"{config['policy_params']:,} params, value {config['value_params']:,} params")
     log(f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs x {cfg.unroll_length} steps per batch; "
-          f"{cfg.num_chunks} chunks of {steps_per_chunk:,} steps = {total:,} steps per seed on "
-          f"{jax.device_count()} device(s); run dir {run_dir}"
-          + (f"; resuming after chunk {done_chunks}" if resume else ""))
+        f"{cfg.num_chunks} chunks of {steps_per_chunk:,} steps = {total:,} steps per seed on "
+        f"{jax.device_count()} device(s); run dir {run_dir}"
+        + (f"; resuming after chunk {done_chunks}" if resume else ""))
 
     sharding, replicated = seed_sharding(cfg, runner)
     runner = common.put_global(runner, sharding)
@@ -779,7 +779,7 @@ def train(cfg: Config, resume: bool = False) -> tuple[RunnerState, Path]:
         if cfg.num_seeds > 1:
             for record in records:
                 log(f"    seed {record['seed']}: eval return {record['eval_return_mean']:.2f}"
-                      f" ± {record['eval_return_std']:.2f}")
+                    f" ± {record['eval_return_std']:.2f}")
     if main:
         common.plot_runs([str(run_dir)], run_dir / "learning_curve.png")
     log(f"done in {common.format_seconds(time.time() - start)}; wrote {run_dir}")
