@@ -223,14 +223,14 @@ def main(argv=None) -> int:
     }
     trainers = {f"trainers/{name}": functools.partial(
         trainer_throughput, name, args.task, args.num_envs, args.unroll) for name in MODELS}
-    if args.trainers:  # TruKAN-Fixed against Brax PPO first, then the other models
+    if args.trainers:  # TruKAN-Fixed against Brax PPO first
         sections["trainers/TruKAN-Fixed"] = trainers.pop("trainers/TruKAN-Fixed")
     if args.brax:
         sections["brax_ppo"] = lambda: brax_ppo_throughput(args.task, args.num_envs, args.tiny)
-    if args.trainers:
-        sections.update(trainers)
+    if args.trainers:  # where TruKAN-Fixed's time goes, then the other models
         sections["phases"] = lambda: trainer_phases(args.task, args.num_envs, args.unroll,
                                                     args.repeats)
+        sections.update(trainers)
     sections["env_only_lockstep"] = lambda: env_only(args.task, args.num_envs, args.unroll,
                                                      args.repeats, False)
     for name, measure in sections.items():  # written as it goes, so a cut-off run keeps its part

@@ -367,13 +367,44 @@ class CheckpointError(Exception):
     """A checkpoint file is missing, damaged or does not match what the caller expects."""
 
 
+# The mjx.Data fields that the next mjx.step reads (MuJoCo's integration state, the controls
+# and applied forces, and the constraint solver's warm start). The step's forward pass
+# recomputes every other field (kinematics, inertia, contacts, constraint Jacobians: 96% of a
+# humanoid's 31 kB per env) before using it, so checkpoints leave them out.
+MJX_STATE_FIELDS = ("time", "qpos", "qvel", "act", "history", "plugin_state", "qacc_warmstart",
+                    "ctrl", "qfrc_applied", "xfrc_applied", "eq_active", "mocap_pos",
+                    "mocap_quat", "userdata")
+
+
+def _is_mjx_data(x: Any) -> bool:
+    from mujoco import mjx
+
+    return isinstance(x, mjx.Data)
+
+
+def resume_state(tree: Any) -> Any:
+    """`tree` with every mjx.Data cut down to a dict of its MJX_STATE_FIELDS."""
+    return jax.tree_util.tree_map(
+        lambda x: {f: getattr(x, f) for f in MJX_STATE_FIELDS} if _is_mjx_data(x) else x,
+        tree, is_leaf=_is_mjx_data)
+
+
+def with_resume_state(like: Any, state: Any) -> Any:
+    """`like` with the values of `state` (a resume_state tree) put in; the fields that the
+    next step recomputes keep like's values."""
+    return jax.tree_util.tree_map(lambda x, s: x.replace(**s) if _is_mjx_data(x) else s,
+                                  like, state, is_leaf=_is_mjx_data)
+
+
 def save_checkpoint(path: str | os.PathLike, tree: Any, meta: dict) -> None:
     """Write a pytree of arrays plus a JSON-able dict to one .npz file, atomically.
 
-    The data go to a temporary file in the same directory, are flushed to disk, and the
-    file is renamed over `path`, so a kill at any moment leaves the previous file intact.
+    MuJoCo states in the tree are written as their resume_state. The data go to a temporary
+    file in the same directory, are flushed to disk, and the file is renamed over `path`, so
+    a kill at any moment leaves the previous file intact.
     """
     path = Path(path)
+    tree = resume_state(tree)
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
     arrays = {f"leaf{i}": np.asarray(leaf) for i, (_, leaf) in enumerate(leaves)}
     names = [jax.tree_util.keystr(key_path) for key_path, _ in leaves]
@@ -393,10 +424,12 @@ def save_checkpoint(path: str | os.PathLike, tree: Any, meta: dict) -> None:
 def load_checkpoint(path: str | os.PathLike, like: Any) -> tuple[Any, dict]:
     """Read a checkpoint into the structure of `like`; returns (tree, meta).
 
+    MuJoCo states get the saved fields and like's values for the rest (see resume_state).
     Raises CheckpointError naming the file when it is missing, truncated or corrupt, or
     when its leaves do not match `like` in names, shapes or dtypes.
     """
     path = Path(path)
+    full, like = like, resume_state(like)
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
@@ -417,7 +450,7 @@ def load_checkpoint(path: str | os.PathLike, like: Any) -> tuple[Any, dict]:
             raise CheckpointError(f"checkpoint {path}: leaf {name} is {got.dtype}{list(got.shape)},"
                                   f" expected {want.dtype}{list(want.shape)}")
     tree = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in stored])
-    return tree, header["meta"]
+    return with_resume_state(full, tree), header["meta"]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -776,7 +776,7 @@ def train(cfg: Config, resume: bool = False) -> tuple[RunnerState, Path]:
         eval_start = time.time()
         stats = common.fetch(evaluate(runner, chunk_eval_keys(chunk)))
         timing = {"train_seconds": eval_start - chunk_start, "eval_seconds": time.time() - eval_start}
-        host_runner = common.fetch(runner)
+        host_runner = common.fetch(common.resume_state(runner))  # what a checkpoint keeps
         check_finite(metrics, host_runner, env_steps, run_dir)
         sps = progress.sps(env_steps * cfg.num_seeds)
         records = [{"seed": seed, "env_steps": env_steps, "wall_time": time.time() - start,

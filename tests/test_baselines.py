@@ -148,8 +148,10 @@ def test_the_three_cores_give_identical_gae_losses_and_adamw_steps():
 
 
 @pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan])
-def test_end_to_end_on_humanoid_stand(module, tmp_path):
-    cfg = module.Config(task="stand", num_envs=8, num_eval_envs=2, unroll_length=8,
+def test_end_to_end_writes_finite_metrics_and_a_checkpoint(module, tmp_path):
+    # The core is rpo_trukan's (checked above) and its humanoid run is in test_trukan.py; here
+    # a small task checks each network trains end to end (the humanoid only adds compile time).
+    cfg = module.Config(task="CartpoleBalance", num_envs=8, num_eval_envs=2, unroll_length=8,
                         num_minibatches=4, accumulate=2, update_epochs=1, eval_every=64,
                         total_steps=128, run_dir=str(tmp_path / "run"))
     runner, run_dir = module.train(cfg)

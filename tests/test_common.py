@@ -59,14 +59,41 @@ def test_nan_physics_is_a_termination_with_zero_reward(cartpole):
     chex.assert_tree_all_finite((out.obs, out.final_obs, out.reward))
 
 
-def test_humanoid_env_matches_the_paper_sizes():
+@pytest.fixture(scope="module")
+def humanoid():
     env = common.make_env("stand", num_envs=2)
+    return env, jax.jit(env.reset), jax.jit(env.step)
+
+
+def test_humanoid_env_matches_the_paper_sizes(humanoid):
+    env, reset, step = humanoid
     assert (env.name, env.obs_size, env.action_size) == ("HumanoidStand", 67, 21)
-    state, obs = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    state, obs = reset(jax.random.PRNGKey(0))
     chex.assert_shape(obs, (2, 67))
-    state, out = jax.jit(env.step)(state, jnp.zeros((2, 21)))
+    state, out = step(state, jnp.zeros((2, 21)))
     chex.assert_tree_all_finite(out)
     assert 0.0 <= float(out.reward.min()) and float(out.reward.max()) <= 1.0
+
+
+def test_a_humanoid_checkpoint_holds_only_the_mujoco_state_and_resumes_bit_exactly(
+        humanoid, tmp_path):
+    _, reset, step = humanoid
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (40, 2, 21), minval=-1, maxval=1)
+    state, _ = reset(jax.random.PRNGKey(0))
+    for action in actions[:30]:  # fallen onto the floor: contacts and a warm start in play
+        state, _ = step(state, action)
+    common.save_checkpoint(tmp_path / "ckpt.npz", state, {})
+    nbytes = lambda tree: sum(x.nbytes for x in jax.tree_util.tree_leaves(tree))  # noqa: E731
+    assert nbytes(common.resume_state(state)) < 0.1 * nbytes(state)
+    other, _ = reset(jax.random.PRNGKey(9))
+    resumed, _ = common.load_checkpoint(tmp_path / "ckpt.npz", other)
+    # The fields left out keep the other state's values, which the next step recomputes.
+    assert not np.allclose(resumed.inner.data.xpos, state.inner.data.xpos)
+    for action in actions[30:]:
+        state, out = step(state, action)
+        resumed, resumed_out = step(resumed, action)
+        chex.assert_trees_all_equal(resumed_out, out)
+    chex.assert_trees_all_equal(resumed, state)
 
 
 def test_evaluation_is_deterministic_for_a_fixed_key():
