@@ -237,12 +237,18 @@ def make_evaluator(env: VecEnv, policy_fn: PolicyFn) -> Callable[[Any, jax.Array
 # ---------------------------------------------------------------------------------------------
 
 
-def create_run_dir(run_dir: str | os.PathLike, config: dict) -> Path:
-    """Make a new run directory and write config.json; refuse to reuse an existing one."""
+def refuse_existing_run_dir(run_dir: str | os.PathLike) -> None:
+    """FileExistsError if `run_dir` exists and holds anything."""
     path = Path(run_dir)
     if path.exists() and any(path.iterdir()):
         raise FileExistsError(f"run directory {path} already exists; choose another --run-dir"
                               " or pass --resume to continue it")
+
+
+def create_run_dir(run_dir: str | os.PathLike, config: dict) -> Path:
+    """Make a new run directory and write config.json; refuse to reuse an existing one."""
+    refuse_existing_run_dir(run_dir)
+    path = Path(run_dir)
     path.mkdir(parents=True, exist_ok=True)
     (path / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
     return path

@@ -834,6 +834,8 @@ def main(argv: list[str] | None = None) -> int:
             if not (resume or cfg.run_dir):  # a default name holds each host's own clock
                 raise ValueError("--distributed needs --run-dir (or --resume) on a filesystem "
                                  "that every host sees")
+            if not resume:  # every host refuses, not process 0 alone (the others would hang)
+                common.refuse_existing_run_dir(cfg.run_dir)
             common.init_distributed()
         if resume:
             cfg = resume_config(Path(resume), given)

@@ -244,3 +244,16 @@ def test_two_hosts_with_distributed_match_the_single_process_run(tmp_path):
 def test_distributed_without_a_run_dir_is_refused(capsys):
     assert R.main(SMALL + ["--distributed"]) == 2
     assert "--distributed needs --run-dir" in _error_line(capsys)
+
+
+def test_distributed_into_an_existing_run_dir_is_refused_by_every_process(finished_run):
+    """Process 1 alone, its coordinator never started: it must refuse the existing run dir
+    itself (exit 2) instead of waiting for process 0, which is the one that would notice."""
+    run_dir, _ = finished_run
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COORDINATOR_ADDRESS": f"localhost:{_free_port()}",
+           "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1"}
+    host = subprocess.run([sys.executable, str(ROOT / "rpo_trukan.py"), *SMALL, "--distributed",
+                           "--run-dir", str(run_dir)], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert host.returncode == 2
+    assert "already exists" in host.stderr.strip().splitlines()[-1]
