@@ -29,19 +29,21 @@ def test_env_outputs_have_the_documented_shapes_and_dtypes(cartpole):
 def test_episode_hitting_the_time_limit_is_truncated_and_restarts_from_a_fresh_reset(cartpole):
     env, reset, step = cartpole
     state, _ = reset(jax.random.PRNGKey(1))
-    actions = jnp.full((999, 4, env.action_size), 0.3)
-    run = jax.jit(lambda s: jax.lax.scan(lambda s, a: step(s, a), s, actions))
-    state, outs = run(state)
-    assert not outs.truncated.any() and not outs.terminated.any()
+    action = jnp.full((4, env.action_size), 0.3)
+    rewards = []
+    for _ in range(999):  # the compiled step again (a scan of it would compile anew)
+        state, out = step(state, action)
+        assert not out.truncated.any() and not out.terminated.any()
+        rewards.append(out.reward)
     np.testing.assert_array_equal(state.t, 999)
 
     # The wrapper's reset key for this step, to rebuild the reset it must restart from.
     _, reset_key = jax.random.split(state.key)
-    expected = jax.vmap(env.env.reset)(jax.random.split(reset_key, 4))
-    state, out = step(state, jnp.full((4, env.action_size), 0.3))
+    expected = jax.jit(jax.vmap(env.env.reset))(jax.random.split(reset_key, 4))
+    state, out = step(state, action)
     assert out.truncated.all() and not out.terminated.any()
     np.testing.assert_array_equal(out.episode_length, 1000)
-    np.testing.assert_allclose(out.episode_return, outs.reward.sum(0) + out.reward, rtol=1e-5)
+    np.testing.assert_allclose(out.episode_return, np.sum(rewards, 0) + out.reward, rtol=1e-5)
     np.testing.assert_array_equal(state.t, 0)
     np.testing.assert_array_equal(state.episode_return, 0.0)
     chex.assert_trees_all_close(out.obs, expected.obs)
