@@ -375,8 +375,8 @@ class CheckpointError(Exception):
 
 # The mjx.Data fields that the next mjx.step reads (MuJoCo's integration state, the controls
 # and applied forces, and the constraint solver's warm start). The step's forward pass
-# recomputes every other field (kinematics, inertia, contacts, constraint Jacobians: 96% of a
-# humanoid's 31 kB per env) before using it, so checkpoints leave them out.
+# recomputes every other field (kinematics, inertia, contacts, constraint Jacobians: 97% of a
+# humanoid's 30.5 kB of mjx.Data per env) before using it, so checkpoints leave them out.
 MJX_STATE_FIELDS = ("time", "qpos", "qvel", "act", "history", "plugin_state", "qacc_warmstart",
                     "ctrl", "qfrc_applied", "xfrc_applied", "eq_active", "mocap_pos",
                     "mocap_quat", "userdata")
