@@ -46,7 +46,7 @@ reproduce: install
 	[ -f results/brax_ppo-walk/metrics.jsonl ] || \
 	  $(BIN)/python brax_ppo.py --task walk --run-dir results/brax_ppo-walk
 	$(BIN)/python common.py plot results/* -o docs/figure2.png
-	$(BIN)/python common.py table results/*
+	$(BIN)/python common.py table --paper-grid results/*
 
 clean:
 	rm -rf $(VENV) .pytest_cache

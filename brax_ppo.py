@@ -73,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
         record = {"seed": args.seed, "env_steps": int(env_steps), "wall_time": time.time() - start,
                   "sps": float(metrics.get("training/sps", 0.0)),
                   "eval_return_mean": float(metrics["eval/episode_reward"]),
-                  "eval_return_std": float(metrics.get("eval/episode_reward_std", 0.0))}
+                  "eval_return_std": float(metrics.get("eval/episode_reward_std", 0.0)),
+                  "device": jax.devices()[0].device_kind}
         common.append_metrics(run_dir, record)
         print(progress.line(int(env_steps), record["eval_return_mean"], record["eval_return_std"]),
               flush=True)

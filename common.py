@@ -515,18 +515,41 @@ def plot_runs(run_dirs: list[str], out: str | os.PathLike) -> None:
     plt.close(fig)
 
 
-def results_table(run_dirs: list[str]) -> str:
+PAPER_MODELS = ("TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN")
+
+
+def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
     """Markdown table per task and model: return at the last eval (mean over seeds), peak of
-    the seed-mean curve, seeds, steps reached (at which every seed has an eval)."""
-    lines = ["| task | model | last eval return | peak return | seeds | steps reached |",
-             "| --- | --- | --- | --- | --- | --- |"]
-    curves = load_curves(run_dirs)
-    for task, model in sorted(curves, key=lambda k: (_task_order(k[0]), k[1])):
+    the seed-mean curve, seeds, steps reached (at which every seed has an eval) and the cards
+    that ran it. With paper_grid, the paper's cells that have no run say "not run yet"."""
+    lines = ["| task | model | last eval return | peak return | seeds | steps reached | card |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    curves, cards = load_curves(run_dirs), run_cards(run_dirs)
+    cells = set(curves)
+    if paper_grid:
+        cells |= {(task, model) for task in HUMANOID_TASKS for model in PAPER_MODELS}
+    for task, model in sorted(cells, key=lambda k: (_task_order(k[0]), k[1])):
+        name = HUMANOID_TASKS.get(task, task)
+        if (task, model) not in curves:
+            lines.append(f"| {name} | {model} |{' not run yet |' * 5}")
+            continue
         steps, mean, low, high = aggregate(curves[(task, model)])
         spread = f" ({low[-1]:.1f} - {high[-1]:.1f})" if len(curves[(task, model)]) > 1 else ""
-        lines.append(f"| {HUMANOID_TASKS.get(task, task)} | {model} | {mean[-1]:.1f}{spread} | "
-                     f"{mean.max():.1f} | {len(curves[(task, model)])} | {steps[-1] / 1e6:.1f}M |")
+        lines.append(f"| {name} | {model} | {mean[-1]:.1f}{spread} | {mean.max():.1f} | "
+                     f"{len(curves[(task, model)])} | {steps[-1] / 1e6:.1f}M | "
+                     f"{' + '.join(sorted(cards[(task, model)])) or 'not recorded'} |")
     return "\n".join(lines)
+
+
+def run_cards(run_dirs: list[str]) -> dict[tuple[str, str], set[str]]:
+    """{(task, model): the devices named in the metrics records} (older runs name none)."""
+    cards: dict[tuple[str, str], set[str]] = {}
+    for run_dir in run_dirs:
+        config = json.loads((Path(run_dir) / "config.json").read_text())
+        key = (config.get("task", "?"), config.get("model", "?"))
+        cards.setdefault(key, set()).update(
+            r["device"] for r in read_metrics(run_dir) if "device" in r)
+    return cards
 
 
 def _task_order(task: str):
@@ -542,10 +565,12 @@ def main(argv: list[str] | None = None) -> int:
     plot.add_argument("-o", "--out", default="fig.png", help="output PNG (default fig.png)")
     table = commands.add_parser("table", help="markdown table of last and peak eval return")
     table.add_argument("run_dirs", nargs="+", help="run directories with config.json and metrics.jsonl")
+    table.add_argument("--paper-grid", action="store_true",
+                       help="also list the paper's tasks x models that have no run (not run yet)")
     args = parser.parse_args(argv)
     try:
         if args.command == "table":
-            print(results_table(args.run_dirs))
+            print(results_table(args.run_dirs, args.paper_grid))
             return 0
         plot_runs(args.run_dirs, args.out)
     except (FileNotFoundError, KeyError, json.JSONDecodeError) as err:

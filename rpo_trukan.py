@@ -781,7 +781,7 @@ def train(cfg: Config, resume: bool = False) -> tuple[RunnerState, Path]:
         sps = progress.sps(env_steps * cfg.num_seeds)
         records = [{"seed": seed, "env_steps": env_steps, "wall_time": time.time() - start,
                     "sps": sps, "compile_seconds": compile_seconds, **timing,
-                    "learning_rate": cfg.learning_rate,
+                    "learning_rate": cfg.learning_rate, "device": jax.devices()[0].device_kind,
                     **{k: common.plain(v[s]) for k, v in {**stats, **metrics}.items()}}
                    for s, seed in enumerate(seeds)]
         history.extend(records)

@@ -159,6 +159,7 @@ def test_end_to_end_writes_finite_metrics_and_a_checkpoint(module, tmp_path):
     assert [r["env_steps"] for r in records] == [64, 128]
     for record in records:
         assert all(np.isfinite(v) for v in record.values() if isinstance(v, float))
+        assert record["device"] == jax.devices()[0].device_kind
     chex.assert_tree_all_finite(runner.params)
     assert (run_dir / "checkpoint.npz").exists() and (run_dir / "learning_curve.png").exists()
     assert json.loads((run_dir / "config.json").read_text())["model"] == module.model_name(cfg)

@@ -216,6 +216,18 @@ def test_table_command_gives_last_and_peak_return_seeds_and_steps(tmp_path):
                              *(str(tmp_path / n) for n in "abc")], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     rows = result.stdout.strip().splitlines()
-    assert rows[2] == "| HumanoidWalk | KAN | 52.0 | 52.0 | 1 | 5.0M |"
+    assert rows[2] == "| HumanoidWalk | KAN | 52.0 | 52.0 | 1 | 5.0M | not recorded |"
     # mean curve 12.5, 22.5, 32.5, 42.5, (50 + 1) / 2 = 25.5: peak 42.5, last 25.5 (1.0 - 50.0)
-    assert rows[3] == "| HumanoidWalk | TruKAN-Fixed | 25.5 (1.0 - 50.0) | 42.5 | 2 | 5.0M |"
+    assert rows[3] == ("| HumanoidWalk | TruKAN-Fixed | 25.5 (1.0 - 50.0) | 42.5 | 2 | 5.0M |"
+                       " not recorded |")
+
+
+def test_table_names_the_card_and_marks_the_paper_cells_without_a_run(tmp_path):
+    _fake_run(tmp_path / "a", "SineKAN", 0, 0.0)
+    metrics = tmp_path / "a" / "metrics.jsonl"
+    metrics.write_text(metrics.read_text().replace('"seed": 0', '"seed": 0, "device": "H9"'))
+    rows = common.results_table([str(tmp_path / "a")], paper_grid=True).splitlines()[2:]
+    assert len(rows) == 12  # 3 tasks x 4 models
+    assert rows[0] == "| HumanoidStand | KAN |" + " not run yet |" * 5
+    assert "| HumanoidWalk | SineKAN | 50.0 | 50.0 | 1 | 5.0M | H9 |" in rows
+    assert sum("not run yet" in row for row in rows) == 11

@@ -262,6 +262,7 @@ def test_end_to_end_on_humanoid_stand_writes_finite_metrics_and_a_checkpoint(tmp
         assert all(np.isfinite(v) for v in record.values() if isinstance(v, float))
         assert {"eval_return_mean", "policy_loss", "value_loss", "entropy", "approx_kl",
                 "clip_fraction", "sps", "learning_rate"} <= set(record)
+        assert record["device"] == jax.devices()[0].device_kind  # the table's card column
     assert not np.allclose(runner.params["actor"]["layer0"]["coef"],
                            initial.params["actor"]["layer0"]["coef"])
     assert (run_dir / "checkpoint.npz").stat().st_size > 0
