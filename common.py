@@ -528,6 +528,7 @@ def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
     cells = set(curves)
     if paper_grid:
         cells |= {(task, model) for task in HUMANOID_TASKS for model in PAPER_MODELS}
+        cells.add(("walk", "Brax-PPO"))  # brax_ppo.py: the MLP reference on HumanoidWalk
     for task, model in sorted(cells, key=lambda k: (_task_order(k[0]), k[1])):
         name = HUMANOID_TASKS.get(task, task)
         if (task, model) not in curves:
@@ -564,11 +565,13 @@ def main(argv: list[str] | None = None) -> int:
     plot.add_argument("run_dirs", nargs="+", help="run directories with config.json and metrics.jsonl")
     plot.add_argument("-o", "--out", default="fig.png", help="output PNG (default fig.png)")
     table = commands.add_parser("table", help="markdown table of last and peak eval return")
-    table.add_argument("run_dirs", nargs="+", help="run directories with config.json and metrics.jsonl")
+    table.add_argument("run_dirs", nargs="*", help="run directories with config.json and metrics.jsonl")
     table.add_argument("--paper-grid", action="store_true",
                        help="also list the paper's tasks x models that have no run (not run yet)")
     args = parser.parse_args(argv)
     try:
+        if args.command == "table" and not (args.run_dirs or args.paper_grid):
+            parser.error("table needs run directories (or --paper-grid)")
         if args.command == "table":
             print(results_table(args.run_dirs, args.paper_grid))
             return 0

@@ -227,7 +227,13 @@ def test_table_names_the_card_and_marks_the_paper_cells_without_a_run(tmp_path):
     metrics = tmp_path / "a" / "metrics.jsonl"
     metrics.write_text(metrics.read_text().replace('"seed": 0', '"seed": 0, "device": "H9"'))
     rows = common.results_table([str(tmp_path / "a")], paper_grid=True).splitlines()[2:]
-    assert len(rows) == 12  # 3 tasks x 4 models
+    assert len(rows) == 13  # 3 tasks x 4 models and Brax PPO on HumanoidWalk
     assert rows[0] == "| HumanoidStand | KAN |" + " not run yet |" * 5
     assert "| HumanoidWalk | SineKAN | 50.0 | 50.0 | 1 | 5.0M | H9 |" in rows
-    assert sum("not run yet" in row for row in rows) == 11
+    assert sum("not run yet" in row for row in rows) == 12
+
+
+def test_table_without_runs_or_paper_grid_is_an_error():
+    result = subprocess.run([sys.executable, str(common.__file__), "table"],
+                            capture_output=True, text=True)
+    assert result.returncode == 2 and "--paper-grid" in result.stderr
