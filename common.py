@@ -301,10 +301,11 @@ class Progress:
     def line(self, env_steps: int, eval_mean: float, eval_std: float) -> str:
         elapsed = time.time() - self.start_time
         sps = (env_steps - self.start_step) / max(elapsed, 1e-9)
-        remaining = (self.total_steps - env_steps) / max(sps, 1e-9)
+        # no steps yet (Brax PPO's first eval comes before any training): no rate, no ETA
+        eta = format_seconds((self.total_steps - env_steps) / sps) if sps > 0 else "?"
         pct = 100.0 * env_steps / self.total_steps
         return (f"[{pct:5.1f}%] steps {env_steps:>12,} | {sps:>9,.0f} SPS | "
-                f"ETA {format_seconds(remaining)} | eval return {eval_mean:8.2f} ± {eval_std:.2f}")
+                f"ETA {eta} | eval return {eval_mean:8.2f} ± {eval_std:.2f}")
 
     def sps(self, env_steps: int) -> float:
         return (env_steps - self.start_step) / max(time.time() - self.start_time, 1e-9)

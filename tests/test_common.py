@@ -173,6 +173,7 @@ def test_progress_line_reports_percent_steps_sps_eta_and_return():
     line = progress.line(250, 12.5, 1.5)
     assert line.startswith("[ 25.0%]") and "250" in line and "ETA 0m30s" in line
     assert "25 SPS" in line and "12.50 ± 1.50" in line
+    assert "ETA ? |" in common.Progress(total_steps=1000).line(0, 0.0, 0.0)  # no rate yet
 
 
 def _fake_run(path, model, seed, offset):
