@@ -299,8 +299,7 @@ class Progress:
         self.start_time = time.time()
 
     def line(self, env_steps: int, eval_mean: float, eval_std: float) -> str:
-        elapsed = time.time() - self.start_time
-        sps = (env_steps - self.start_step) / max(elapsed, 1e-9)
+        sps = self.sps(env_steps)
         # no steps yet (Brax PPO's first eval comes before any training): no rate, no ETA
         eta = format_seconds((self.total_steps - env_steps) / sps) if sps > 0 else "?"
         pct = 100.0 * env_steps / self.total_steps
@@ -465,20 +464,36 @@ def load_checkpoint(path: str | os.PathLike, like: Any) -> tuple[Any, dict]:
 # ---------------------------------------------------------------------------------------------
 
 
-def load_curves(run_dirs: list[str]) -> dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]]:
-    """{(task, model): [(env_steps, eval_return_mean) per run and seed]} from run directories."""
-    curves: dict[tuple[str, str], list] = {}
+def load_runs(run_dirs: list[str]) -> dict[tuple[str, str], list[list[dict]]]:
+    """{(task, model): [the metrics records of each run]} from run directories; a record
+    without a seed takes its run's."""
+    runs: dict[tuple[str, str], list[list[dict]]] = {}
     for run_dir in run_dirs:
         config = json.loads((Path(run_dir) / "config.json").read_text())
-        by_seed: dict[Any, list[dict]] = {}
-        for record in read_metrics(run_dir):
-            by_seed.setdefault(record.get("seed", config.get("seed")), []).append(record)
-        key = (config.get("task", "?"), config.get("model", "?"))
-        for records in by_seed.values():
-            steps = np.array([r["env_steps"] for r in records], float)
-            returns = np.array([r["eval_return_mean"] for r in records], float)
-            curves.setdefault(key, []).append((steps, returns))
+        records = [{"seed": config.get("seed"), **r} for r in read_metrics(run_dir)]
+        runs.setdefault((config.get("task", "?"), config.get("model", "?")), []).append(records)
+    return runs
+
+
+def seed_curves(runs: dict[tuple[str, str], list[list[dict]]]
+                ) -> dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]]:
+    """{(task, model): [(env_steps, eval_return_mean) per run and seed]} from load_runs."""
+    curves: dict[tuple[str, str], list] = {}
+    for key, runs_of_key in runs.items():
+        for run in runs_of_key:
+            by_seed: dict[Any, list[dict]] = {}
+            for record in run:
+                by_seed.setdefault(record["seed"], []).append(record)
+            for records in by_seed.values():
+                steps = np.array([r["env_steps"] for r in records], float)
+                returns = np.array([r["eval_return_mean"] for r in records], float)
+                curves.setdefault(key, []).append((steps, returns))
     return curves
+
+
+def load_curves(run_dirs: list[str]) -> dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]]:
+    """{(task, model): [(env_steps, eval_return_mean) per run and seed]} from run directories."""
+    return seed_curves(load_runs(run_dirs))
 
 
 def aggregate(curves: list[tuple[np.ndarray, np.ndarray]]):
@@ -525,7 +540,8 @@ def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
     that ran it. With paper_grid, the paper's cells that have no run say "not run yet"."""
     lines = ["| task | model | last eval return | peak return | seeds | steps reached | card |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
-    curves, cards = load_curves(run_dirs), run_cards(run_dirs)
+    runs = load_runs(run_dirs)
+    curves = seed_curves(runs)
     cells = set(curves)
     if paper_grid:
         cells |= {(task, model) for task in HUMANOID_TASKS for model in PAPER_MODELS}
@@ -539,19 +555,13 @@ def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
         spread = f" ({low[-1]:.1f} - {high[-1]:.1f})" if len(curves[(task, model)]) > 1 else ""
         lines.append(f"| {name} | {model} | {mean[-1]:.1f}{spread} | {mean.max():.1f} | "
                      f"{len(curves[(task, model)])} | {steps[-1] / 1e6:.1f}M | "
-                     f"{' + '.join(sorted(cards[(task, model)])) or 'not recorded'} |")
+                     f"{run_cards(runs[(task, model)]) or 'not recorded'} |")
     return "\n".join(lines)
 
 
-def run_cards(run_dirs: list[str]) -> dict[tuple[str, str], set[str]]:
-    """{(task, model): the devices named in the metrics records} (older runs name none)."""
-    cards: dict[tuple[str, str], set[str]] = {}
-    for run_dir in run_dirs:
-        config = json.loads((Path(run_dir) / "config.json").read_text())
-        key = (config.get("task", "?"), config.get("model", "?"))
-        cards.setdefault(key, set()).update(
-            r["device"] for r in read_metrics(run_dir) if "device" in r)
-    return cards
+def run_cards(runs_of_key: list[list[dict]]) -> str:
+    """The devices named in these runs' metrics records, joined (older runs name none)."""
+    return " + ".join(sorted({r["device"] for run in runs_of_key for r in run if "device" in r}))
 
 
 def _task_order(task: str):
@@ -571,9 +581,9 @@ def main(argv: list[str] | None = None) -> int:
                        help="also list the paper's tasks x models that have no run (not run yet)")
     args = parser.parse_args(argv)
     try:
-        if args.command == "table" and not (args.run_dirs or args.paper_grid):
-            parser.error("table needs run directories (or --paper-grid)")
         if args.command == "table":
+            if not (args.run_dirs or args.paper_grid):
+                parser.error("table needs run directories (or --paper-grid)")
             print(results_table(args.run_dirs, args.paper_grid))
             return 0
         plot_runs(args.run_dirs, args.out)
