@@ -1,5 +1,6 @@
 """Resume after SIGKILL, the NaN guard, and bad input: one clear line, exit code 2."""
 
+import functools
 import json
 import os
 import shutil
@@ -220,21 +221,22 @@ def test_two_hosts_with_distributed_match_the_single_process_run(tmp_path):
     args = [sys.executable, str(ROOT / "rpo_trukan.py"), *TWO_CHUNKS, "--num-seeds", "2"]
     cpu = {**os.environ, "JAX_PLATFORMS": "cpu"}
     port = _free_port()
-    hosts = [subprocess.Popen(args + ["--distributed", "--run-dir", str(tmp_path / "multi")],
-                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                              env={**cpu, "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
-                                   "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": str(i),
-                                   "XLA_FLAGS": "--xla_force_host_platform_device_count=1"})
+    start = functools.partial(subprocess.Popen, cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    hosts = [start(args + ["--distributed", "--run-dir", str(tmp_path / "multi")],
+                   env={**cpu, "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
+                        "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": str(i),
+                        "XLA_FLAGS": "--xla_force_host_platform_device_count=1"})
              for i in range(2)]
-    outputs = [host.communicate(timeout=600) for host in hosts]
+    # The single process runs beside them: three compiles share the two cores.
+    single = start(args + ["--run-dir", str(tmp_path / "single")],
+                   env={**cpu, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    outputs = [process.communicate(timeout=600) for process in hosts + [single]]
     assert [host.returncode for host in hosts] == [0, 0], outputs[0][1][-2000:]
     assert "on 2 device(s)" in outputs[0][0] and "eval return" in outputs[0][0]
     assert "RPO on" not in outputs[1][0] and "eval return" not in outputs[1][0], \
         "process 0 alone prints (gloo's own lines aside)"
-    single = subprocess.run(args + ["--run-dir", str(tmp_path / "single")], cwd=ROOT,
-                            capture_output=True, text=True,
-                            env={**cpu, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
-    assert single.returncode == 0, single.stderr[-2000:]
+    assert single.returncode == 0, outputs[2][1][-2000:]
     _same(_records(tmp_path / "multi"), _records(tmp_path / "single"))
     like = R.init_runners(R.make_train(R.parse_args(TWO_CHUNKS + ["--num-seeds", "2"])[0]))
     chex.assert_trees_all_close(common_load(tmp_path / "multi", like).params,
