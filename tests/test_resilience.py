@@ -177,14 +177,18 @@ def test_each_seed_of_a_multi_seed_run_equals_its_single_seed_run(three_seeds, t
     assert records[0]["eval_return_mean"] != records[1]["eval_return_mean"], "seeds must differ"
 
 
-def _run_on_four_cpu_devices(args, run_dir):
+def _start_on_four_cpu_devices(args, run_dir):
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
            "JAX_PLATFORMS": "cpu"}
-    result = subprocess.run([sys.executable, str(ROOT / "rpo_trukan.py"), *args,
+    return subprocess.Popen([sys.executable, str(ROOT / "rpo_trukan.py"), *args,
                              "--run-dir", str(run_dir)], cwd=ROOT, env=env,
-                            capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert "on 4 device(s)" in result.stdout
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _finished_on_four_devices(process):
+    stdout, stderr = process.communicate(timeout=900)
+    assert process.returncode == 0, stderr[-2000:]
+    assert "on 4 device(s)" in stdout
 
 
 def _first_chunk(records):
@@ -196,14 +200,16 @@ def _first_chunk(records):
 
 def test_seeds_sharded_over_four_devices_match_the_single_device_run(three_seeds, tmp_path):
     # Three seeds do not split over four devices: four seeds, of which 0-2 are compared.
-    _run_on_four_cpu_devices(TWO_CHUNKS + ["--num-seeds", "4"], tmp_path / "four")
+    _finished_on_four_devices(_start_on_four_cpu_devices(TWO_CHUNKS + ["--num-seeds", "4"],
+                                                         tmp_path / "four"))
     sharded = [r for r in _records(tmp_path / "four") if r["seed"] < 3]
     _same(_first_chunk(sharded), _first_chunk(_records(three_seeds)))
 
 
 def test_envs_sharded_over_four_devices_match_the_single_device_run(tmp_path):
+    sharded = _start_on_four_cpu_devices(TWO_CHUNKS, tmp_path / "sharded")  # beside this one
     assert R.main(TWO_CHUNKS + ["--run-dir", str(tmp_path / "single")]) == 0
-    _run_on_four_cpu_devices(TWO_CHUNKS, tmp_path / "sharded")
+    _finished_on_four_devices(sharded)
     _same(_first_chunk(_records(tmp_path / "sharded")), _first_chunk(_records(tmp_path / "single")))
 
 
