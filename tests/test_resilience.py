@@ -1,6 +1,5 @@
 """Resume after SIGKILL, the NaN guard, and bad input: one clear line, exit code 2."""
 
-import functools
 import json
 import os
 import shutil
@@ -177,12 +176,16 @@ def test_each_seed_of_a_multi_seed_run_equals_its_single_seed_run(three_seeds, t
     assert records[0]["eval_return_mean"] != records[1]["eval_return_mean"], "seeds must differ"
 
 
+def _start_trukan(args, env):
+    """rpo_trukan.py in a process of its own, its output piped (read it with communicate)."""
+    return subprocess.Popen([sys.executable, str(ROOT / "rpo_trukan.py"), *args], cwd=ROOT,
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
 def _start_on_four_cpu_devices(args, run_dir):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
-           "JAX_PLATFORMS": "cpu"}
-    return subprocess.Popen([sys.executable, str(ROOT / "rpo_trukan.py"), *args,
-                             "--run-dir", str(run_dir)], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return _start_trukan(args + ["--run-dir", str(run_dir)],
+                         {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+                          "JAX_PLATFORMS": "cpu"})
 
 
 def _finished_on_four_devices(process):
@@ -224,19 +227,17 @@ def _free_port():
 def test_two_hosts_with_distributed_match_the_single_process_run(tmp_path):
     """--distributed: two CPU processes (gloo) of one device each, the two seeds split over
     them, give the single process's metrics on two local devices (same sharding)."""
-    args = [sys.executable, str(ROOT / "rpo_trukan.py"), *TWO_CHUNKS, "--num-seeds", "2"]
+    args = [*TWO_CHUNKS, "--num-seeds", "2"]
     cpu = {**os.environ, "JAX_PLATFORMS": "cpu"}
     port = _free_port()
-    start = functools.partial(subprocess.Popen, cwd=ROOT, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True)
-    hosts = [start(args + ["--distributed", "--run-dir", str(tmp_path / "multi")],
-                   env={**cpu, "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
-                        "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": str(i),
-                        "XLA_FLAGS": "--xla_force_host_platform_device_count=1"})
+    hosts = [_start_trukan(args + ["--distributed", "--run-dir", str(tmp_path / "multi")],
+                           {**cpu, "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
+                            "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": str(i),
+                            "XLA_FLAGS": "--xla_force_host_platform_device_count=1"})
              for i in range(2)]
     # The single process runs beside them: three compiles share the two cores.
-    single = start(args + ["--run-dir", str(tmp_path / "single")],
-                   env={**cpu, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    single = _start_trukan(args + ["--run-dir", str(tmp_path / "single")],
+                           {**cpu, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
     outputs = [process.communicate(timeout=600) for process in hosts + [single]]
     assert [host.returncode for host in hosts] == [0, 0], outputs[0][1][-2000:]
     assert "on 2 device(s)" in outputs[0][0] and "eval return" in outputs[0][0]
@@ -244,7 +245,7 @@ def test_two_hosts_with_distributed_match_the_single_process_run(tmp_path):
         "process 0 alone prints (gloo's own lines aside)"
     assert single.returncode == 0, outputs[2][1][-2000:]
     _same(_records(tmp_path / "multi"), _records(tmp_path / "single"))
-    like = R.init_runners(R.make_train(R.parse_args(TWO_CHUNKS + ["--num-seeds", "2"])[0]))
+    like = R.init_runners(R.make_train(R.parse_args(args)[0]))
     chex.assert_trees_all_close(common_load(tmp_path / "multi", like).params,
                                 common_load(tmp_path / "single", like).params, rtol=1e-5, atol=1e-6)
 
