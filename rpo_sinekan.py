@@ -53,7 +53,8 @@ class Config:
     unroll_length: int = _flag(16, "env steps per env per collected batch")
     num_minibatches: int = _flag(32, "minibatches per collected batch")
     accumulate: int = _flag(8, "minibatches whose gradients are averaged into one AdamW step")
-    update_epochs: int = _flag(4, "passes over each collected batch")
+    update_epochs: int = _flag(1, "passes over each collected batch (1: the paper's four AdamW "
+                                  "steps per batch, 32 minibatches / 8 accumulated)")
     gamma: float = _flag(0.97, "discount")
     gae_lambda: float = _flag(0.95, "GAE lambda")
     normalize_rewards: bool = _flag(True, "divide rewards by the running std of the discounted "
@@ -85,8 +86,10 @@ class Config:
     value_params: int = _flag(38_000, "target value parameter count for the automatic width")
     hidden: int | None = _flag(None, "hidden width (default: chosen to fit the two targets)")
     # --- network flags (SineKAN) -------------------------------------------------------------
-    grid: int = _flag(8, "sine terms per edge (frequencies per layer)")
-    layer_norm: bool = _flag(True, "LayerNorm before every SineKAN layer")
+    grid: int = _flag(5, "sine terms per edge (frequencies per layer); 5, the paper's grid "
+                         "for all models (the SineKAN code's default is 8)")
+    layer_norm: bool = _flag(False, "LayerNorm before every SineKAN layer (off as in the "
+                                    "SineKAN code and the paper's baseline)")
 
     def resolved(self) -> "Config":
         """Fill the per-task defaults that were left unset."""
@@ -138,6 +141,9 @@ PHASE_A, PHASE_K, PHASE_C = 0.9724108095811765, 0.9884401790754128, 0.9994495534
 
 def model_name(cfg: Config) -> str:
     return "SineKAN"
+
+
+KNOT_LEAVES: tuple[str, ...] = ()  # no knots: every leaf counts for the width
 
 
 def param_lr_scale(name: str, cfg: Config) -> float:
@@ -218,25 +224,34 @@ def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
 # =============================================================================================
 
 
-def count_params(tree: Any) -> int:
-    return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(tree))
+def count_params(tree: Any, leave_out: tuple[str, ...] = ()) -> int:
+    """Parameters in a pytree of arrays, skipping the leaves whose dict key is in leave_out."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return sum(int(np.prod(x.shape)) for path, x in leaves
+               if getattr(path[-1], "key", None) not in leave_out)
 
 
-def network_sizes(obs_size: int, action_size: int, hidden: int, cfg: Config) -> tuple[int, int]:
-    """(policy, value) parameter counts at this hidden width, from the real init's shapes."""
+def network_sizes(obs_size: int, action_size: int, hidden: int, cfg: Config,
+                  knots: bool = True) -> tuple[int, int]:
+    """(policy, value) parameter counts at this hidden width, from the real init's shapes;
+    knots=False leaves out the KNOT_LEAVES."""
     key = jax.random.PRNGKey(0)
     actor = jax.eval_shape(lambda: init_network(key, obs_size, 2 * action_size, hidden, cfg))
     critic = jax.eval_shape(lambda: init_network(key, obs_size, 1, hidden, cfg))
-    return count_params(actor), count_params(critic)
+    leave_out = () if knots else KNOT_LEAVES
+    return count_params(actor, leave_out), count_params(critic, leave_out)
 
 
 def choose_hidden(obs_size: int, action_size: int, cfg: Config) -> int:
     """The width whose policy and value counts are nearest (summed relative error) the targets.
 
     Every count is a quadratic in the width (edges between hidden layers grow as h^2), so
-    three real inits fix it and the search over widths costs nothing.
+    three real inits fix it and the search over widths costs nothing. Knots are not counted:
+    the paper keeps every parameter but the knot configuration identical, so learnable knots
+    come on top of the fixed-knot width.
     """
-    samples = np.array([network_sizes(obs_size, action_size, h, cfg) for h in (1, 2, 3)], float)
+    samples = np.array([network_sizes(obs_size, action_size, h, cfg, knots=False)
+                        for h in (1, 2, 3)], float)
     fits = [np.polyfit([1, 2, 3], samples[:, j], 2) for j in range(2)]
     widths = np.arange(2, 1025)
     error = (np.abs(np.polyval(fits[0], widths) / cfg.policy_params - 1)
@@ -418,12 +433,16 @@ def adamw_update(grads, state: AdamState, params, learning_rates, decay_mask, cf
 
 
 def param_groups(params: dict, cfg: Config) -> tuple[Any, Any]:
-    """Per-leaf learning rates (scaled by param_lr_scale) and weight-decay mask (ndim >= 2)."""
+    """Per-leaf learning rates (scaled by param_lr_scale) and weight-decay mask: weight
+    tensors (ndim >= 2) decay; biases, LayerNorm and knots (positions, not weights) do not."""
     def learning_rate(path, _):
         return cfg.learning_rate * param_lr_scale(path[-1].key, cfg)
 
+    def decays(path, p):
+        return float(p.ndim >= 2 and path[-1].key not in KNOT_LEAVES)
+
     learning_rates = jax.tree_util.tree_map_with_path(learning_rate, params)
-    decay_mask = jax.tree_util.tree_map(lambda p: float(p.ndim >= 2), params)
+    decay_mask = jax.tree_util.tree_map_with_path(decays, params)
     return learning_rates, decay_mask
 
 
@@ -616,10 +635,11 @@ def check_finite(metrics: dict, runner: RunnerState, env_steps: int, run_dir: Pa
 
 def run_config(cfg: Config, trainer: Trainer) -> dict:
     """What config.json records: every flag plus the derived model, width and counts."""
-    policy, value = network_sizes(trainer.env.obs_size, trainer.env.action_size, trainer.hidden,
-                                  cfg)
+    sizes = trainer.env.obs_size, trainer.env.action_size, trainer.hidden, cfg
+    policy, value = network_sizes(*sizes)
+    knots = policy + value - sum(network_sizes(*sizes, knots=False))
     return {**dataclasses.asdict(cfg), "model": model_name(cfg), "hidden": trainer.hidden,
-            "policy_params": policy, "value_params": value}
+            "policy_params": policy, "value_params": value, "knot_params": knots}
 
 
 # Flags that may differ when a run is resumed: where it lives and how long it goes on.
@@ -633,8 +653,8 @@ def resume_config(run_dir: Path, overrides: dict) -> Config:
         raise common.CheckpointError(f"cannot resume: {path} does not exist")
     saved = json.loads(path.read_text())
     names = {f.name for f in dataclasses.fields(Config)}
-    if saved.get("model") is None or not set(saved) - {"model", "hidden", "policy_params",
-                                                        "value_params"} <= names:
+    derived = {"model", "hidden", "policy_params", "value_params", "knot_params"}
+    if saved.get("model") is None or not set(saved) - derived <= names:
         raise common.CheckpointError(f"cannot resume: {run_dir} was written by another model "
                                      f"({saved.get('model')}), not by this file")
     cfg = Config(**{k: saved[k] for k in names if k in saved})
@@ -717,7 +737,8 @@ def train(cfg: Config, resume: bool = False) -> tuple[RunnerState, Path]:
     steps_per_chunk = cfg.iterations_per_chunk * cfg.batch_size
     total = cfg.num_chunks * steps_per_chunk
     log(f"{config['model']}-RPO on {trainer.env.name}: hidden {trainer.hidden}, policy "
-        f"{config['policy_params']:,} params, value {config['value_params']:,} params")
+        f"{config['policy_params']:,} params, value {config['value_params']:,} params"
+        + (f" (knots {config['knot_params']:,} of them)" if config["knot_params"] else ""))
     log(f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs x {cfg.unroll_length} steps per batch; "
         f"{cfg.num_chunks} chunks of {steps_per_chunk:,} steps = {total:,} steps per seed on "
         f"{jax.device_count()} device(s); run dir {run_dir}"

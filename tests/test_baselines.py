@@ -40,7 +40,7 @@ def test_bspline_basis_matches_scipy_inside_and_outside_the_grid():
 
 
 def test_kan_layer_far_off_grid_is_finite_and_the_silu_branch_keeps_gradient():
-    cfg = dataclasses.replace(KAN_CFG, layer_norm=False)
+    cfg = KAN_CFG
     layer = rpo_kan.init_layer(jax.random.PRNGKey(0), 3, 2, cfg)
     x = jnp.array([[50.0, -50.0, 7.0]])
     grads = jax.grad(lambda x: rpo_kan.apply_layer(layer, x, cfg).sum())(x)
@@ -68,21 +68,27 @@ def numpy_sinekan(x, amplitude, freq, phases, bias):
 
 
 def test_sinekan_forward_matches_a_direct_numpy_evaluation():
-    cfg = dataclasses.replace(SINE_CFG, layer_norm=False)
+    cfg = SINE_CFG
     layer = rpo_sinekan.init_layer(jax.random.PRNGKey(2), 4, 3, cfg, first=True)
-    np.testing.assert_allclose(layer["freq"], np.arange(1, 9))
+    assert cfg.grid == 5  # the paper's grid for every model
+    np.testing.assert_allclose(layer["freq"], np.arange(1, 6))
     x = np.random.default_rng(3).normal(size=(6, 4)).astype(np.float32)
     scale = np.prod([rpo_sinekan.PHASE_A * n ** -rpo_sinekan.PHASE_K + rpo_sinekan.PHASE_C
-                     for n in range(1, 8)])
-    phases = np.array([[(g / 9 + np.pi * i / 3) * scale for g in range(1, 9)] for i in range(4)])
-    np.testing.assert_allclose(rpo_sinekan.sine_phases(4, 8), phases, rtol=1e-6)
+                     for n in range(1, 5)])
+    phases = np.array([[(g / 6 + np.pi * i / 3) * scale for g in range(1, 6)] for i in range(4)])
+    np.testing.assert_allclose(rpo_sinekan.sine_phases(4, 5), phases, rtol=1e-6)
     expected = numpy_sinekan(x, np.asarray(layer["amplitude"]), np.asarray(layer["freq"]), phases,
                              np.asarray(layer["bias"]))
     np.testing.assert_allclose(rpo_sinekan.apply_layer(layer, jnp.asarray(x), cfg), expected,
                                rtol=1e-4, atol=1e-5)
     later = rpo_sinekan.init_layer(jax.random.PRNGKey(2), 4, 3, cfg, first=False)
-    np.testing.assert_allclose(later["freq"], np.arange(1, 9) / 9, rtol=1e-6)
+    np.testing.assert_allclose(later["freq"], np.arange(1, 6) / 6, rtol=1e-6)
     np.testing.assert_allclose(later["bias"], 1 / 3)
+
+
+def test_baselines_default_to_the_papers_grid_5_without_layer_norm():
+    for cfg in (KAN_CFG, SINE_CFG):
+        assert cfg.grid == 5 and not cfg.layer_norm
 
 
 @pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan])
@@ -94,7 +100,7 @@ def test_parameter_counts_fit_the_paper_budgets(module):
 
 
 CORE = ["count_params", "network_sizes", "choose_hidden", "ObsStats", "init_obs_stats",
-        "update_obs_stats", "normalize_obs", "policy_mean_std", "value_fn", "gaussian_log_prob",
+        "update_obs_stats", "normalize_obs", "scale_rewards", "policy_mean_std", "value_fn", "gaussian_log_prob",
         "gaussian_entropy", "rpo_noise", "gae_advantages", "clipped_policy_loss",
         "clipped_value_loss", "Batch", "rpo_loss", "AdamState", "adamw_init", "adamw_update",
         "param_groups", "clip_by_global_norm", "RunnerState", "Transition", "Trainer",
@@ -121,30 +127,6 @@ def _shared_flags(module):
 def test_every_rpo_flag_and_default_matches_rpo_trukan(module):
     assert _shared_flags(module) == _shared_flags(rpo_trukan)
     assert not hasattr(module.Config(), "learnable_knots")
-
-
-def test_the_three_cores_give_identical_gae_losses_and_adamw_steps():
-    rng = np.random.default_rng(4)
-    T, N = 6, 3
-    arrays = [jnp.asarray(rng.normal(size=(T, N)), jnp.float32) for _ in range(3)]
-    terminated = jnp.asarray(rng.random((T, N)) < 0.2)
-    done = terminated | jnp.asarray(rng.random((T, N)) < 0.2)
-    batch = rpo_trukan.Batch(*(jnp.asarray(rng.normal(size=s), jnp.float32)
-                               for s in [(8,), (8,), (8,), (8,), (8,), (8,)]))
-    params = {"w": jnp.asarray(rng.normal(size=(3, 2)), jnp.float32)}
-    grads = {"w": jnp.asarray(rng.normal(size=(3, 2)), jnp.float32)}
-    results = []
-    for module in (rpo_trukan, rpo_kan, rpo_sinekan):
-        cfg = module.Config(task="walk").resolved()
-        lrs, mask = module.param_groups(params, cfg)
-        results.append((
-            module.gae_advantages(*arrays, terminated, done, cfg.gamma, cfg.gae_lambda),
-            module.clipped_policy_loss(batch.logp_old, batch.value_old, batch.advantage, cfg.clip_eps),
-            module.clipped_value_loss(batch.obs, batch.value_old, batch.ret, cfg.clip_eps),
-            module.adamw_update(grads, module.adamw_init(params), params, lrs, mask, cfg),
-        ))
-    # Each module has its own AdamState class, so compare the leaves.
-    chex.assert_trees_all_equal(*[jax.tree_util.tree_leaves(r) for r in results])
 
 
 @pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan])

@@ -109,20 +109,26 @@ def test_layer_output_shapes_and_edge_formula(knots):
     np.testing.assert_allclose(y, expected + np.array([0.5, -1.0]), rtol=1e-5, atol=1e-6)
 
 
-def test_huge_inputs_give_finite_outputs_and_gradients():
-    cfg = dataclasses.replace(CFG, learnable_knots=True, knots="per-output")
-    params = R.init_network(jax.random.PRNGKey(4), 67, 42, 39, cfg)
+def test_layer_norm_keeps_huge_inputs_finite_where_the_powers_overflow_without_it():
     x = 1e4 * jax.random.normal(jax.random.PRNGKey(5), (16, 67))
-    out, grads = jax.value_and_grad(lambda p: R.apply_network(p, x, cfg).sum())(params)
-    chex.assert_tree_all_finite((out, grads))
+    for layer_norm in (True, False):
+        cfg = dataclasses.replace(CFG, learnable_knots=True, knots="per-output",
+                                  layer_norm=layer_norm)
+        params = R.init_network(jax.random.PRNGKey(4), 67, 42, 39, cfg)
+        out, grads = jax.value_and_grad(lambda p: R.apply_network(p, x, cfg).sum())(params)
+        finite = all(bool(jnp.isfinite(leaf).all())
+                     for leaf in jax.tree_util.tree_leaves((out, grads)))
+        assert finite == layer_norm, layer_norm  # x^3 cubed again by the next layer: inf
 
 
-def test_parameter_counts_fit_the_paper_budgets_at_width_39():
+def test_parameter_counts_fit_the_paper_budgets_at_width_39_fixed_and_learnable():
     hidden = R.choose_hidden(67, 21, CFG)
     policy, value = R.network_sizes(67, 21, hidden, CFG)
     assert hidden == 39
     assert 48_000 <= policy <= 53_000 and 36_000 <= value <= 40_000
     learn = dataclasses.replace(CFG, learnable_knots=True)
+    assert R.choose_hidden(67, 21, learn) == 39  # the knots come on top of the same width
+    assert R.network_sizes(67, 21, 39, learn, knots=False) == (policy, value)
     assert R.network_sizes(67, 21, 39, learn)[0] - policy == 6 * (67 + 39 + 39)  # K + 1 logits per input
 
 
@@ -132,7 +138,8 @@ def test_adamw_matches_optax_with_two_groups_and_weight_decay():
     params = {"layer0": {"coef": jax.random.normal(keys[0], (4, 3, 9)), "bias": jnp.ones(3),
                          "knot_logits": jax.random.normal(keys[1], (4, 6))}}
     labels = {"layer0": {"coef": "main", "bias": "main", "knot_logits": "slow"}}
-    mask = lambda p: jax.tree_util.tree_map(lambda x: x.ndim >= 2, p)  # noqa: E731
+    # Weight decay on the coefficients only: knots are positions, biases are not weights.
+    mask = {"layer0": {"coef": True, "bias": False, "knot_logits": False}}
     reference = optax.multi_transform({
         "main": optax.adamw(3e-3, b1=0.9, b2=0.99, eps=1e-8, weight_decay=1e-2, mask=mask),
         "slow": optax.adamw(3e-4, b1=0.9, b2=0.99, eps=1e-8, weight_decay=1e-2, mask=mask),
@@ -288,3 +295,136 @@ def test_learns_cartpole_swingup_well_above_a_random_policy(tmp_path):
     assert 10 < random_return < 40
     assert trained["eval_return_mean"] > 2 * random_return, (trained["eval_return_mean"],
                                                              random_return)
+
+
+# --- The rollout path: what collect() stores is what the losses read ----------------------
+
+# CartpoleSwingup, 8 envs x 8 steps, a 5-step time limit (every env truncates mid-rollout),
+# lambda 0 and raw rewards (so each return is r + gamma V(next)), a floor std of 1e-6.
+ROLLOUT = R.Config(task="CartpoleSwingup", num_envs=8, num_eval_envs=2, unroll_length=8,
+                   num_minibatches=2, accumulate=1, update_epochs=1, hidden=4, episode_length=5,
+                   gae_lambda=0.0, normalize_rewards=False, zeta=0.2, min_std=1e-6,
+                   eval_every=64, total_steps=64)
+
+
+@pytest.fixture(scope="module", params=["rollout", "update"])
+def rollout_trainer(request):
+    """(trainer, jitted collect, runner after one warm-up collect, so the obs statistics
+    are not the identity)."""
+    trainer = R.make_train(dataclasses.replace(ROLLOUT, perturb=request.param))
+    collect = jax.jit(trainer.collect)
+    runner, _, _ = collect(trainer.init(jax.random.PRNGKey(0)))
+    assert float(runner.obs_stats.count) == 64
+    return trainer, collect, runner
+
+
+def constant_policy(params, cfg, mean, raw_std):
+    """The runner's actor with every coefficient zero: it outputs its last bias everywhere."""
+    actor = jax.tree_util.tree_map(jnp.zeros_like, params["actor"])
+    actor["layer2"]["bias"] = jnp.array([mean, raw_std])
+    return {**params, "actor": actor}
+
+
+def test_rollout_samples_around_mu_plus_z_and_stores_the_unperturbed_log_prob(rollout_trainer):
+    trainer, collect, runner = rollout_trainer
+    cfg = trainer.cfg
+    mu, std = 0.3, 1e-6  # raw std -30: sigmoid(-30) ~ 1e-13, so std is the floor
+    runner = runner._replace(params=constant_policy(runner.params, cfg, mu, -30.0))
+    _, batch, _ = collect(runner)
+    shift = np.asarray(batch.action)[:, 0] - mu
+    if cfg.perturb == "rollout":  # z ~ U(-zeta, zeta) moved the mean; the noise is 1e-6
+        assert np.abs(shift).max() <= cfg.zeta + 1e-5
+        assert shift.min() < -0.8 * cfg.zeta and shift.max() > 0.8 * cfg.zeta
+        assert abs(shift.mean()) < 0.25 * cfg.zeta
+    else:  # update mode: the rollout is the unperturbed N(mu, sigma)
+        assert np.abs(shift).max() < 1e-5
+    expected = -0.5 * (shift / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)
+    np.testing.assert_allclose(batch.logp_old, expected, rtol=1e-5)
+
+
+def test_first_minibatch_of_a_fresh_batch_has_ratio_one(rollout_trainer):
+    # The stored log-prob and the one the loss recomputes must agree exactly (the same obs
+    # statistics, the same unperturbed distribution); in update mode the loss draws z, so it
+    # is checked with zeta 0.
+    trainer, collect, runner = rollout_trainer
+    _, batch, _ = collect(runner)
+    first = jax.tree_util.tree_map(lambda x: x[: trainer.cfg.batch_size // 2], batch)
+    cfg = dataclasses.replace(trainer.cfg, zeta=0.0)
+    mean, std = R.policy_mean_std(runner.params["actor"], first.obs, cfg)
+    np.testing.assert_allclose(R.gaussian_log_prob(first.action, mean, std), first.logp_old,
+                               rtol=1e-5, atol=1e-5)
+    _, metrics = R.rpo_loss(runner.params, first, jax.random.PRNGKey(1), cfg)
+    assert abs(float(metrics["approx_kl"])) < 1e-6 and float(metrics["clip_fraction"]) == 0.0
+
+
+def test_a_truncated_step_bootstraps_from_the_final_obs_not_the_reset_obs(rollout_trainer):
+    trainer, collect, runner = rollout_trainer
+    cfg, env = trainer.cfg, trainer.env
+    critic = jax.tree_util.tree_map(lambda x: 30 * x, runner.params["critic"])  # V of O(1)
+    runner = runner._replace(params={**runner.params, "critic": critic})
+    _, batch, _ = collect(runner)
+    T, N = cfg.unroll_length, cfg.num_envs
+    actions = np.asarray(batch.action).reshape(T, N, -1)
+    # Replay the rollout's env steps (deterministic given state and action).
+    step = jax.jit(env.step)
+    state, outs = runner.env_state, []
+    for t in range(T):
+        state, out = step(state, jnp.clip(actions[t], -1.0, 1.0))
+        outs.append(jax.device_get(out))
+    value = lambda obs: np.asarray(R.value_fn(critic, R.normalize_obs(runner.obs_stats, obs), cfg))  # noqa: E731
+    reward = np.stack([o.reward for o in outs])
+    truncated = np.stack([o.truncated for o in outs])
+    assert truncated.sum() >= N and not np.stack([o.terminated for o in outs]).any()
+    from_final = reward + cfg.gamma * np.stack([value(o.final_obs) for o in outs])
+    from_reset = reward + cfg.gamma * np.stack([value(o.obs) for o in outs])
+    returns = np.asarray(batch.ret).reshape(T, N)
+    np.testing.assert_allclose(returns, from_final, rtol=1e-4, atol=1e-4)
+    assert np.abs(from_reset - from_final)[truncated].min() > 1e-2, "the test must tell them apart"
+
+
+def numpy_normalize_rewards(rollouts, dones, gamma):
+    """CleanRL's NormalizeReward, per env: the discounted return G = gamma G + r restarts
+    after an episode's last step; rewards are divided by the std of every G seen so far
+    (here the statistics take a whole rollout at a time)."""
+    running = np.zeros(rollouts[0].shape[1])
+    seen, scaled = [], []
+    for rewards, done in zip(rollouts, dones):
+        for t in range(len(rewards)):
+            running = gamma * running + rewards[t]
+            seen.append(running.copy())
+            running = np.where(done[t], 0.0, running)
+        scaled.append(rewards / np.sqrt(np.var(np.concatenate(seen)) + 1e-8))
+    return scaled, running
+
+
+def test_scale_rewards_matches_a_numpy_loop_over_episodes_ending_mid_rollout():
+    rng = np.random.default_rng(11)
+    rollouts = [rng.uniform(0, 1, (6, 4)).astype(np.float32) for _ in range(3)]
+    dones = [rng.random((6, 4)) < 0.25 for _ in range(3)]
+    assert any(d[1:-1].any() for d in dones)
+    stats, discounted, ours = R.init_obs_stats(1), jnp.zeros(4), []
+    for rewards, done in zip(rollouts, dones):
+        stats, discounted, scaled = R.scale_rewards(stats, discounted, jnp.asarray(rewards),
+                                                    jnp.asarray(done), 0.97)
+        ours.append(scaled)
+    expected, running = numpy_normalize_rewards(rollouts, dones, 0.97)
+    for a, b in zip(ours, expected):
+        np.testing.assert_allclose(a, b, rtol=1e-4)
+    np.testing.assert_allclose(discounted, running, rtol=1e-5)
+
+
+def test_a_short_learnable_knots_run_moves_the_knots_and_keeps_them_increasing():
+    cfg = dataclasses.replace(ROLLOUT, learnable_knots=True, episode_length=1000,
+                              learning_rate=1e-2, update_epochs=2)
+    trainer = R.make_train(cfg)
+    runner = trainer.init(jax.random.PRNGKey(2))
+    after, _ = jax.jit(trainer.train_chunk)(runner)
+    for net in ("actor", "critic"):
+        for name, layer in runner.params[net].items():
+            start = R.layer_knots(layer, trainer.cfg)
+            moved = R.layer_knots(after.params[net][name], trainer.cfg)
+            chex.assert_trees_all_close(start, jnp.broadcast_to(R.fixed_knots(trainer.cfg),
+                                                                start.shape), atol=1e-6)
+            assert float(jnp.abs(moved - start).max()) > 1e-5, (net, name)
+            assert bool((jnp.diff(moved, axis=-1) > 0).all()), (net, name)
+            assert bool((moved > cfg.knot_low).all() and (moved < cfg.knot_high).all())
