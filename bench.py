@@ -81,7 +81,9 @@ def network_cost(batch: int, repeats: int) -> dict:
         params = module.init_network(jax.random.PRNGKey(1), 67, 42, hidden, cfg)
         loss = lambda p, x, m=module, c=cfg: (m.apply_network(p, x, c) ** 2).mean()  # noqa: E731
         _, seconds = timed(jax.grad(loss), params, x, repeats=repeats)
-        results[name] = {"ms": 1e3 * seconds, "params": rpo_trukan.count_params(params)}
+        weights = common.count_params(params, module.KNOT_LEAVES)  # knots come on top
+        results[name] = {"ms": 1e3 * seconds, "params": weights,
+                         "knot_params": common.count_params(params) - weights}
     count = results["TruKAN-Fixed"]["params"]
     h = mlp_width(count, 67, 42)
     sizes = [67, h, h, 42]
@@ -94,7 +96,7 @@ def network_cost(batch: int, repeats: int) -> dict:
         return (x ** 2).mean()
 
     _, seconds = timed(jax.grad(mlp_loss), mlp, x, repeats=repeats)
-    results[f"MLP (h={h})"] = {"ms": 1e3 * seconds, "params": rpo_trukan.count_params(mlp)}
+    results[f"MLP (h={h})"] = {"ms": 1e3 * seconds, "params": common.count_params(mlp)}
     return results
 
 

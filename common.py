@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import sys
 import tempfile
@@ -183,6 +184,59 @@ def _where_tree(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
         return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
 
     return jax.tree_util.tree_map(select, on_true, on_false)
+
+
+# ---------------------------------------------------------------------------------------------
+# Observation and reward normalisation (CleanRL's NormalizeObservation / NormalizeReward,
+# as pure functions: the statistics live in each rpo file's runner state)
+# ---------------------------------------------------------------------------------------------
+
+
+class ObsStats(NamedTuple):
+    """Running mean and variance (Welford / Chan's parallel merge) of the observations, or of
+    the discounted return (a 1-vector) for scale_rewards."""
+    count: jax.Array
+    mean: jax.Array
+    m2: jax.Array
+
+
+def init_obs_stats(obs_size: int) -> ObsStats:
+    return ObsStats(jnp.zeros(()), jnp.zeros(obs_size), jnp.zeros(obs_size))
+
+
+def update_obs_stats(stats: ObsStats, obs: jax.Array) -> ObsStats:
+    obs = obs.reshape(-1, obs.shape[-1])
+    n = obs.shape[0]
+    batch_mean = obs.mean(0)
+    batch_m2 = ((obs - batch_mean) ** 2).sum(0)
+    count = stats.count + n
+    delta = batch_mean - stats.mean
+    mean = stats.mean + delta * n / count
+    m2 = stats.m2 + batch_m2 + delta ** 2 * stats.count * n / count
+    return ObsStats(count, mean, m2)
+
+
+def normalize_obs(stats: ObsStats, obs: jax.Array) -> jax.Array:
+    var = jnp.where(stats.count > 1, stats.m2 / jnp.maximum(stats.count, 1), 1.0)
+    return jnp.clip((obs - stats.mean) * jax.lax.rsqrt(var + 1e-8), -10.0, 10.0)
+
+
+def scale_rewards(stats: ObsStats, discounted: jax.Array, rewards: jax.Array,
+                  done: jax.Array, gamma: float):
+    """CleanRL's NormalizeReward on a (T, N) rollout: rewards / std of the discounted return.
+
+    discounted (N,) carries each env's running discounted return across rollouts (restarted
+    where an episode ends); returns (stats, discounted, scaled rewards).
+    """
+    def accumulate(running, step):
+        reward, cut = step
+        running = gamma * running + reward
+        return jnp.where(cut, 0.0, running), running
+
+    discounted, returns = jax.lax.scan(accumulate, discounted, (rewards, done))
+    stats = update_obs_stats(stats, returns[..., None])
+    std = jnp.sqrt(stats.m2[0] / jnp.maximum(stats.count, 1) + 1e-8)
+    return stats, discounted, rewards / std
 
 
 # ---------------------------------------------------------------------------------------------
@@ -457,6 +511,288 @@ def load_checkpoint(path: str | os.PathLike, like: Any) -> tuple[Any, dict]:
                                   f" expected {want.dtype}{list(want.shape)}")
     tree = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in stored])
     return with_resume_state(full, tree), header["meta"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Run harness: the host-side loop every rpo_*.py file hands its Config and make_train to
+# ---------------------------------------------------------------------------------------------
+#
+# What it needs of an algorithm file: a frozen Config dataclass whose fields carry their help
+# text (metadata "help", optionally "choices"), and make_train(cfg) -> a Trainer with cfg (the
+# resolved config), env, hidden, model (its name), sizes (parameter counts for config.json),
+# init(key) -> runner, train_chunk(runner) -> (runner, metrics) and evaluate(runner, key) ->
+# metrics; a runner has params, env_state and obs. The harness does not know the network.
+
+
+def flag(default, help_text: str, **kwargs):
+    """A Config field with its --help text (and, as kwargs, argparse choices)."""
+    return dataclasses.field(default=default, metadata={"help": help_text, **kwargs})
+
+
+def count_params(tree: Any, leave_out: tuple[str, ...] = ()) -> int:
+    """Parameters in a pytree of arrays, skipping the leaves whose dict key is in leave_out."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return sum(int(np.prod(x.shape)) for path, x in leaves
+               if getattr(path[-1], "key", None) not in leave_out)
+
+
+def width_for_budget(sizes_at: Callable[[int], tuple[int, int]], targets: tuple[int, int]) -> int:
+    """The hidden width whose (policy, value) counts sizes_at(width) are nearest (summed
+    relative error) the targets. Every count is a quadratic in the width (edges between
+    hidden layers grow as h^2), so three real inits fix it and the search costs nothing."""
+    samples = np.array([sizes_at(h) for h in (1, 2, 3)], float)
+    fits = [np.polyfit([1, 2, 3], samples[:, j], 2) for j in range(2)]
+    widths = np.arange(2, 1025)
+    error = sum(np.abs(np.polyval(fit, widths) / target - 1) for fit, target in zip(fits, targets))
+    return int(widths[np.argmin(error)])
+
+
+class OneLineParser(argparse.ArgumentParser):
+    def error(self, message):  # one clear line and exit code 2, no usage dump
+        self.exit(2, f"error: {message} (see --help)\n")
+
+
+def parse_args(config_cls: type, argv: list[str] | None = None, description: str = ""
+               ) -> tuple[Any, dict, str | None, bool]:
+    """(config, the flags given explicitly, --resume RUN_DIR or None, --distributed): one flag
+    per Config field, its help text beside its default."""
+    argv = sys.argv[1:] if argv is None else argv
+    parser = OneLineParser(description=description,
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--resume", default=None, metavar="RUN_DIR",
+                        help="continue this run from its checkpoint (its saved flags are used)")
+    parser.add_argument("--distributed", action="store_true",
+                        help="multi-host run: jax.distributed.initialize() first (see README); "
+                             "needs --run-dir or --resume on a filesystem every host sees")
+    for field in dataclasses.fields(config_cls):
+        flag = "--" + field.name.replace("_", "-")
+        kind = {"int": int, "float": float}.get(str(field.type).split(" ")[0], str)
+        if field.type == "bool":
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction,
+                                default=field.default, help=field.metadata["help"])
+        else:
+            parser.add_argument(flag, type=kind, default=field.default,
+                                choices=field.metadata.get("choices"), help=field.metadata["help"])
+    args = vars(parser.parse_args(argv))
+    resume, distributed = args.pop("resume"), args.pop("distributed")
+    given = {name for name in args
+             if any(a.split("=")[0] in ("--" + name.replace("_", "-"),
+                                        "--no-" + name.replace("_", "-")) for a in argv)}
+    return config_cls(**args), {name: args[name] for name in given}, resume, distributed
+
+
+# Flags that may differ when a run is resumed: where it lives and how long it goes on.
+RESUMABLE_CHANGES = ("run_dir", "total_steps")
+# What config.json holds besides the flags (see run_config).
+DERIVED_KEYS = {"model", "hidden", "policy_params", "value_params", "knot_params"}
+
+
+def resume_config(config_cls: type, run_dir: Path, overrides: dict) -> tuple[Any, str]:
+    """(the saved Config of run_dir with the explicitly given flags checked against it, the
+    saved model name)."""
+    path = run_dir / "config.json"
+    if not path.exists():
+        raise CheckpointError(f"cannot resume: {path} does not exist")
+    saved = json.loads(path.read_text())
+    names = {f.name for f in dataclasses.fields(config_cls)}
+    if saved.get("model") is None or not set(saved) - DERIVED_KEYS <= names:
+        raise CheckpointError(f"cannot resume: {run_dir} was written by another model "
+                              f"({saved.get('model')}), not by this file")
+    cfg = config_cls(**{k: saved[k] for k in names if k in saved})
+    for name, value in overrides.items():
+        if name not in RESUMABLE_CHANGES and value != getattr(cfg, name):
+            raise ValueError(f"--{name.replace('_', '-')} {value} differs from the resumed run's "
+                             f"{getattr(cfg, name)}; only {', '.join(RESUMABLE_CHANGES)} may change")
+    cfg = dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if k in RESUMABLE_CHANGES},
+                              run_dir=str(run_dir))
+    return cfg, saved["model"]
+
+
+def run_config(trainer: Any) -> dict:
+    """What config.json records: every flag plus the derived model, width and counts."""
+    return {**dataclasses.asdict(trainer.cfg), "model": trainer.model, "hidden": trainer.hidden,
+            **trainer.sizes}
+
+
+def default_run_dir(trainer: Any) -> str:
+    cfg = trainer.cfg
+    return f"runs/{trainer.model.lower()}-{cfg.task}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def all_finite(tree: Any) -> bool:
+    return all(bool(jnp.isfinite(x).all()) for x in jax.tree_util.tree_leaves(tree)
+               if jnp.issubdtype(x.dtype, jnp.floating))
+
+
+def check_finite(metrics: dict, runner: Any, env_steps: int, run_dir: Path) -> None:
+    """Stop the run, naming the step and what went bad, before anything is saved."""
+    bad = sorted(k for k, v in metrics.items() if not np.isfinite(v).all())
+    if not all_finite(runner.params):
+        bad.append("parameters")
+    if bad:
+        raise FloatingPointError(f"non-finite {', '.join(bad)} in the chunk ending at env step "
+                                 f"{env_steps:,}; the last good checkpoint is kept in {run_dir}")
+
+
+def seed_sharding(cfg: Any, runner: Any) -> tuple[Any, Any]:
+    """(runner sharding, replicated sharding): how the (seeds, ...) state lies on the devices.
+
+    With several devices the seed axis is split over them when it divides evenly, else (one
+    seed) the env axis is; the rest is replicated. jit then runs each shard where it lies,
+    and XLA inserts the gradient all-reduce where envs are split: no hand-written collectives.
+    """
+    devices = jax.devices()
+    mesh = jax.sharding.Mesh(np.array(devices), ("devices",))
+    spec = jax.sharding.PartitionSpec
+    replicated = jax.sharding.NamedSharding(mesh, spec())
+    all_replicated = jax.tree_util.tree_map(lambda _: replicated, runner)
+    if len(devices) == 1:
+        return all_replicated, replicated
+    if cfg.num_seeds % len(devices) == 0:
+        split = jax.sharding.NamedSharding(mesh, spec("devices"))
+        return jax.tree_util.tree_map(lambda _: split, runner), replicated
+    if cfg.num_seeds == 1 and cfg.num_envs % len(devices) == 0:
+        by_env = jax.sharding.NamedSharding(mesh, spec(None, "devices"))
+
+        def env_leaf(x):  # (seed, env, ...) leaves are split on the env axis
+            return by_env if x.ndim >= 2 and x.shape[1] == cfg.num_envs else replicated
+
+        return all_replicated._replace(env_state=jax.tree_util.tree_map(env_leaf, runner.env_state),
+                                       obs=env_leaf(runner.obs)), replicated
+    raise ValueError(f"--num-seeds {cfg.num_seeds} and --num-envs {cfg.num_envs} cannot be "
+                     f"split over {len(devices)} devices")
+
+
+def num_chunks(cfg: Any) -> int:
+    """Chunks of iterations_per_chunk batches (one eval each) that cover total_steps."""
+    return max(1, math.ceil(cfg.total_steps / (cfg.iterations_per_chunk * cfg.batch_size)))
+
+
+def init_runners(trainer: Any) -> Any:
+    """Runner states of all seeds stacked on a leading axis: seed s uses PRNGKey(seed + s)."""
+    cfg = trainer.cfg
+    keys = jnp.stack([jax.random.PRNGKey(cfg.seed + s) for s in range(cfg.num_seeds)])
+    return jax.jit(jax.vmap(trainer.init))(keys)
+
+
+def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
+    """The Python loop between evaluations: train a chunk, evaluate, checkpoint, log.
+
+    All seeds run in one jitted program (vmap). With resume, the run continues from
+    RUN_DIR/checkpoint.npz (params, optimiser states, normalisers, env states, rngs and
+    metrics so far), so it ends exactly as if uninterrupted. In a multi-host run every
+    process computes and process 0 alone writes files and console lines.
+    """
+    cfg = trainer.cfg
+    main = is_main_process()
+    log = print if main else (lambda *args, **kwargs: None)
+    seeds = [cfg.seed + s for s in range(cfg.num_seeds)]
+    runner = init_runners(trainer)
+    config = run_config(trainer)
+    history: list[dict] = []
+    if resume:
+        run_dir = Path(cfg.run_dir)
+        runner, meta = load_checkpoint(run_dir / "checkpoint.npz", runner)
+        if meta.get("model") != config["model"]:
+            raise CheckpointError(f"checkpoint {run_dir / 'checkpoint.npz'} is from "
+                                  f"{meta.get('model')}, not {config['model']}")
+        history = meta["metrics"]
+        if main:
+            write_metrics(run_dir, history)
+    elif main:
+        run_dir = create_run_dir(cfg.run_dir or default_run_dir(trainer), config)
+    else:
+        run_dir = Path(cfg.run_dir)
+    done_chunks = len(history) // cfg.num_seeds
+    steps_per_chunk = cfg.iterations_per_chunk * cfg.batch_size
+    chunks = num_chunks(cfg)
+    total = chunks * steps_per_chunk
+    log(f"{config['model']}-RPO on {trainer.env.name}: hidden {trainer.hidden}, policy "
+        f"{config['policy_params']:,} params, value {config['value_params']:,} params"
+        + (f" (knots {config['knot_params']:,} of them)" if config["knot_params"] else ""))
+    log(f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs x {cfg.unroll_length} steps per batch; "
+        f"{chunks} chunks of {steps_per_chunk:,} steps = {total:,} steps per seed on "
+        f"{jax.device_count()} device(s); run dir {run_dir}"
+        + (f"; resuming after chunk {done_chunks}" if resume else ""))
+
+    sharding, replicated = seed_sharding(cfg, runner)
+    runner = put_global(runner, sharding)
+    eval_keys = jnp.stack([jax.random.PRNGKey(s + 1_000_003) for s in seeds])
+
+    def chunk_eval_keys(chunk: int):
+        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, chunk)
+        return put_global(keys, sharding.key)  # laid out like the seeds' own keys
+
+    start = time.time()
+    train_chunk = jax.jit(jax.vmap(trainer.train_chunk), out_shardings=(sharding, replicated)
+                          ).lower(runner).compile()
+    evaluate = jax.jit(jax.vmap(trainer.evaluate), out_shardings=replicated
+                       ).lower(runner, chunk_eval_keys(0)).compile()
+    compile_seconds = time.time() - start
+    log(f"compiled in {compile_seconds:.1f}s")
+
+    progress = Progress(total * cfg.num_seeds,
+                        start_step=done_chunks * steps_per_chunk * cfg.num_seeds)
+    for chunk in range(done_chunks, chunks):
+        chunk_start = time.time()
+        runner, metrics = train_chunk(runner)
+        env_steps = (chunk + 1) * steps_per_chunk
+        metrics = fetch(metrics)
+        eval_start = time.time()
+        stats = fetch(evaluate(runner, chunk_eval_keys(chunk)))
+        timing = {"train_seconds": eval_start - chunk_start, "eval_seconds": time.time() - eval_start}
+        host_runner = fetch(resume_state(runner))  # what a checkpoint keeps
+        check_finite(metrics, host_runner, env_steps, run_dir)
+        sps = progress.sps(env_steps * cfg.num_seeds)
+        records = [{"seed": seed, "env_steps": env_steps, "wall_time": time.time() - start,
+                    "sps": sps, "compile_seconds": compile_seconds, **timing,
+                    "learning_rate": cfg.learning_rate, "device": jax.devices()[0].device_kind,
+                    **{k: plain(v[s]) for k, v in {**stats, **metrics}.items()}}
+                   for s, seed in enumerate(seeds)]
+        history.extend(records)
+        if main:
+            save_checkpoint(run_dir / "checkpoint.npz", host_runner,
+                            {"env_steps": env_steps, "model": config["model"],
+                             "config": dataclasses.asdict(cfg), "metrics": history})
+            for record in records:
+                append_metrics(run_dir, record)
+        returns = np.array([r["eval_return_mean"] for r in records])
+        log(progress.line(env_steps * cfg.num_seeds, float(returns.mean()),
+                          float(returns.std())), flush=True)
+        if cfg.num_seeds > 1:
+            for record in records:
+                log(f"    seed {record['seed']}: eval return {record['eval_return_mean']:.2f}"
+                    f" ± {record['eval_return_std']:.2f}")
+    if main:
+        plot_runs([str(run_dir)], run_dir / "learning_curve.png")
+    log(f"done in {format_seconds(time.time() - start)}; wrote {run_dir}")
+    return runner, run_dir
+
+
+def run_main(config_cls: type, make_train: Callable[[Any], Any], description: str,
+             argv: list[str] | None = None) -> int:
+    """An rpo_*.py file's command line: parse, resume or start, train; 0, or 2 with one
+    `error:` line for bad input, a refused resume or a non-finite run."""
+    cfg, given, resume, distributed = parse_args(config_cls, argv, description)
+    try:
+        if distributed:
+            if not (resume or cfg.run_dir):  # a default name holds each host's own clock
+                raise ValueError("--distributed needs --run-dir (or --resume) on a filesystem "
+                                 "that every host sees")
+            if not resume:  # every host refuses, not process 0 alone (the others would hang)
+                refuse_existing_run_dir(cfg.run_dir)
+            init_distributed()
+        saved_model = None
+        if resume:
+            cfg, saved_model = resume_config(config_cls, Path(resume), given)
+        trainer = make_train(cfg)
+        if saved_model not in (None, trainer.model):
+            raise CheckpointError(f"cannot resume: {resume} holds a {saved_model} run")
+        train(trainer, resume=bool(resume))
+    except (ValueError, FileExistsError, CheckpointError, FloatingPointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """SineKAN-RPO: Robust Policy Optimization with SineKAN actor and critic.
 
-One self-contained file (CleanRL style): config -> network -> RPO core -> training loop -> CLI.
-Only env, logging, checkpoint and plot helpers come from common.py. `rpo_kan.py` and
+One self-contained file (CleanRL style): config -> network -> RPO core -> make_train -> main.
+From common.py come only the env, the evaluator and the host-side run harness (CLI,
+eval/checkpoint/log loop, resume, sharding), which is the same for every model. `rpo_kan.py` and
 `rpo_sinekan.py` are copies that differ only in the network section and its flags.
 
     python rpo_sinekan.py --task run
@@ -9,18 +10,12 @@ Only env, logging, checkpoint and plot helpers come from common.py. `rpo_kan.py`
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
-import math
 import sys
-import time
-from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 import common
 
@@ -36,8 +31,7 @@ TASK_DEFAULTS = {
 }
 
 
-def _flag(default, help_text: str, **kwargs):
-    return dataclasses.field(default=default, metadata={"help": help_text, **kwargs})
+_flag = common.flag  # a field with its --help text
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,10 +99,6 @@ class Config:
     def iterations_per_chunk(self) -> int:
         return max(1, round(self.eval_every / self.batch_size))
 
-    @property
-    def num_chunks(self) -> int:
-        return max(1, math.ceil(self.total_steps / (self.iterations_per_chunk * self.batch_size)))
-
 
 def validate(cfg: Config) -> None:
     """Raise ValueError with one clear sentence for a configuration that cannot run."""
@@ -160,7 +150,7 @@ def sine_phases(fan_in: int, grid: int) -> jax.Array:
     """The fixed phase grid p_ig = (g / (G+1) + pi i / (I-1)) R(G), shape (I, G)."""
     g = jnp.arange(1, grid + 1)
     i = jnp.arange(fan_in)[:, None]
-    scale = math.prod(PHASE_A * n ** -PHASE_K + PHASE_C for n in range(1, grid))
+    scale = jnp.prod(PHASE_A * jnp.arange(1.0, grid) ** -PHASE_K + PHASE_C)
     return (g / (grid + 1) + jnp.pi * i / max(fan_in - 1, 1)) * scale
 
 
@@ -224,13 +214,6 @@ def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
 # =============================================================================================
 
 
-def count_params(tree: Any, leave_out: tuple[str, ...] = ()) -> int:
-    """Parameters in a pytree of arrays, skipping the leaves whose dict key is in leave_out."""
-    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    return sum(int(np.prod(x.shape)) for path, x in leaves
-               if getattr(path[-1], "key", None) not in leave_out)
-
-
 def network_sizes(obs_size: int, action_size: int, hidden: int, cfg: Config,
                   knots: bool = True) -> tuple[int, int]:
     """(policy, value) parameter counts at this hidden width, from the real init's shapes;
@@ -239,70 +222,15 @@ def network_sizes(obs_size: int, action_size: int, hidden: int, cfg: Config,
     actor = jax.eval_shape(lambda: init_network(key, obs_size, 2 * action_size, hidden, cfg))
     critic = jax.eval_shape(lambda: init_network(key, obs_size, 1, hidden, cfg))
     leave_out = () if knots else KNOT_LEAVES
-    return count_params(actor, leave_out), count_params(critic, leave_out)
+    return common.count_params(actor, leave_out), common.count_params(critic, leave_out)
 
 
 def choose_hidden(obs_size: int, action_size: int, cfg: Config) -> int:
-    """The width whose policy and value counts are nearest (summed relative error) the targets.
-
-    Every count is a quadratic in the width (edges between hidden layers grow as h^2), so
-    three real inits fix it and the search over widths costs nothing. Knots are not counted:
-    the paper keeps every parameter but the knot configuration identical, so learnable knots
-    come on top of the fixed-knot width.
-    """
-    samples = np.array([network_sizes(obs_size, action_size, h, cfg, knots=False)
-                        for h in (1, 2, 3)], float)
-    fits = [np.polyfit([1, 2, 3], samples[:, j], 2) for j in range(2)]
-    widths = np.arange(2, 1025)
-    error = (np.abs(np.polyval(fits[0], widths) / cfg.policy_params - 1)
-             + np.abs(np.polyval(fits[1], widths) / cfg.value_params - 1))
-    return int(widths[np.argmin(error)])
-
-
-class ObsStats(NamedTuple):
-    """Running mean and variance of observations (Welford / Chan's parallel merge)."""
-    count: jax.Array
-    mean: jax.Array
-    m2: jax.Array
-
-
-def init_obs_stats(obs_size: int) -> ObsStats:
-    return ObsStats(jnp.zeros(()), jnp.zeros(obs_size), jnp.zeros(obs_size))
-
-
-def update_obs_stats(stats: ObsStats, obs: jax.Array) -> ObsStats:
-    obs = obs.reshape(-1, obs.shape[-1])
-    n = obs.shape[0]
-    batch_mean = obs.mean(0)
-    batch_m2 = ((obs - batch_mean) ** 2).sum(0)
-    count = stats.count + n
-    delta = batch_mean - stats.mean
-    mean = stats.mean + delta * n / count
-    m2 = stats.m2 + batch_m2 + delta ** 2 * stats.count * n / count
-    return ObsStats(count, mean, m2)
-
-
-def normalize_obs(stats: ObsStats, obs: jax.Array) -> jax.Array:
-    var = jnp.where(stats.count > 1, stats.m2 / jnp.maximum(stats.count, 1), 1.0)
-    return jnp.clip((obs - stats.mean) * jax.lax.rsqrt(var + 1e-8), -10.0, 10.0)
-
-
-def scale_rewards(stats: ObsStats, discounted: jax.Array, rewards: jax.Array,
-                  done: jax.Array, gamma: float):
-    """CleanRL's NormalizeReward on a (T, N) rollout: rewards / std of the discounted return.
-
-    discounted (N,) carries each env's running discounted return across rollouts (restarted
-    where an episode ends); returns (stats, discounted, scaled rewards).
-    """
-    def accumulate(running, step):
-        reward, cut = step
-        running = gamma * running + reward
-        return jnp.where(cut, 0.0, running), running
-
-    discounted, returns = jax.lax.scan(accumulate, discounted, (rewards, done))
-    stats = update_obs_stats(stats, returns[..., None])
-    std = jnp.sqrt(stats.m2[0] / jnp.maximum(stats.count, 1) + 1e-8)
-    return stats, discounted, rewards / std
+    """The width that fits the policy and value budgets. Knots are not counted: the paper keeps
+    every parameter but the knot configuration identical, so learnable knots come on top."""
+    return common.width_for_budget(
+        lambda h: network_sizes(obs_size, action_size, h, cfg, knots=False),
+        (cfg.policy_params, cfg.value_params))
 
 
 def policy_mean_std(actor: dict, obs: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
@@ -462,8 +390,8 @@ def clip_by_global_norm(grads: Any, max_norm: float) -> tuple[Any, jax.Array]:
 class RunnerState(NamedTuple):
     params: dict  # {"actor": ..., "critic": ...}
     opt_state: AdamState
-    obs_stats: ObsStats
-    reward_stats: ObsStats  # of the discounted return, for scale_rewards
+    obs_stats: common.ObsStats
+    reward_stats: common.ObsStats  # of the discounted return, for scale_rewards
     discounted_return: jax.Array  # (N,)
     env_state: common.EnvState
     obs: jax.Array  # (N, obs) raw observation to act on next
@@ -472,22 +400,19 @@ class RunnerState(NamedTuple):
 
 class Transition(NamedTuple):
     obs: jax.Array  # raw
-    action: jax.Array
+    action: jax.Array  # raw sample
     logp: jax.Array
     value: jax.Array
-    reward: jax.Array
-    terminated: jax.Array
-    done: jax.Array
-    final_obs: jax.Array  # raw, the observation the step reached before auto-reset
-    episode_return: jax.Array
-    episode_length: jax.Array
+    out: common.StepResult  # reward, terminated/truncated, the pre-reset final_obs, episode stats
 
 
 class Trainer(NamedTuple):
-    """One seed's pure functions; `train` vmaps them over the seeds."""
-    cfg: Config
+    """One seed's pure functions; common.train vmaps them over the seeds."""
+    cfg: Config  # resolved: the per-task defaults filled in
     env: common.VecEnv
     hidden: int
+    model: str
+    sizes: dict  # policy_params, value_params (knots included) and knot_params
     init: Callable[[jax.Array], RunnerState]
     collect: Callable[[RunnerState], tuple[RunnerState, Batch, dict]]
     learn: Callable[[dict, AdamState, Batch, jax.Array], tuple[dict, AdamState, dict]]
@@ -497,10 +422,15 @@ class Trainer(NamedTuple):
 
 def make_train(cfg: Config) -> Trainer:
     """Wire the core into scans: train_chunk runs iterations_per_chunk x (rollout, GAE, update)."""
+    validate(cfg)
     cfg = cfg.resolved()
     env = common.make_env(cfg.task, cfg.num_envs, cfg.impl, cfg.episode_length)
     eval_env = common.make_env(cfg.task, cfg.num_eval_envs, cfg.impl, cfg.episode_length)
     hidden = cfg.hidden or choose_hidden(env.obs_size, env.action_size, cfg)
+    policy, value = network_sizes(env.obs_size, env.action_size, hidden, cfg)
+    weights = network_sizes(env.obs_size, env.action_size, hidden, cfg, knots=False)
+    sizes = {"policy_params": policy, "value_params": value,
+             "knot_params": policy + value - sum(weights)}
     updates_per_epoch = cfg.num_minibatches // cfg.accumulate
     minibatch_size = cfg.batch_size // cfg.num_minibatches
 
@@ -511,23 +441,19 @@ def make_train(cfg: Config) -> Trainer:
             "critic": init_network(critic_key, env.obs_size, 1, hidden, cfg),
         }
         env_state, obs = env.reset(env_key, stagger=True)
-        return RunnerState(params, adamw_init(params), init_obs_stats(env.obs_size),
-                           init_obs_stats(1), jnp.zeros(cfg.num_envs),
+        return RunnerState(params, adamw_init(params), common.init_obs_stats(env.obs_size),
+                           common.init_obs_stats(1), jnp.zeros(cfg.num_envs),
                            env_state, obs, key)
 
     def env_step(runner: RunnerState, key: jax.Array):
-        obs = normalize_obs(runner.obs_stats, runner.obs)
+        obs = common.normalize_obs(runner.obs_stats, runner.obs)
         mean, std = policy_mean_std(runner.params["actor"], obs, cfg)
         noise_key, sample_key = jax.random.split(key)
         shift = rpo_noise(noise_key, mean.shape, cfg.zeta) if cfg.perturb == "rollout" else 0.0
         action = mean + shift + std * jax.random.normal(sample_key, mean.shape)
         env_state, out = env.step(runner.env_state, jnp.clip(action, -1.0, 1.0))
-        transition = Transition(
-            obs=runner.obs, action=action, logp=gaussian_log_prob(action, mean, std),
-            value=value_fn(runner.params["critic"], obs, cfg), reward=out.reward,
-            terminated=out.terminated, done=out.terminated | out.truncated,
-            final_obs=out.final_obs, episode_return=out.episode_return,
-            episode_length=out.episode_length)
+        transition = Transition(runner.obs, action, gaussian_log_prob(action, mean, std),
+                                value_fn(runner.params["critic"], obs, cfg), out)
         return runner._replace(env_state=env_state, obs=out.obs), transition
 
     def minibatch_update(carry, minibatches):
@@ -563,25 +489,26 @@ def make_train(cfg: Config) -> Trainer:
         key, rollout_key = jax.random.split(runner.key)
         runner, traj = jax.lax.scan(env_step, runner,
                                     jax.random.split(rollout_key, cfg.unroll_length))
+        out, done = traj.out, traj.out.terminated | traj.out.truncated
         stats = runner.obs_stats  # the rollout's statistics, so logp_old stays exact
-        obs = normalize_obs(stats, traj.obs)
-        next_values = value_fn(runner.params["critic"], normalize_obs(stats, traj.final_obs), cfg)
-        rewards = traj.reward
+        obs = common.normalize_obs(stats, traj.obs)
+        final_obs = common.normalize_obs(stats, out.final_obs)
+        next_values = value_fn(runner.params["critic"], final_obs, cfg)
+        rewards = out.reward
         if cfg.normalize_rewards:
-            reward_stats, discounted, rewards = scale_rewards(
-                runner.reward_stats, runner.discounted_return, rewards, traj.done, cfg.gamma)
+            reward_stats, discounted, rewards = common.scale_rewards(
+                runner.reward_stats, runner.discounted_return, rewards, done, cfg.gamma)
             runner = runner._replace(reward_stats=reward_stats, discounted_return=discounted)
         advantages, returns = gae_advantages(rewards, traj.value, next_values,
-                                             traj.terminated, traj.done, cfg.gamma,
-                                             cfg.gae_lambda)
+                                             out.terminated, done, cfg.gamma, cfg.gae_lambda)
         batch = Batch(obs, traj.action, traj.logp, traj.value, advantages, returns)
         batch = jax.tree_util.tree_map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
-        finished = traj.episode_length > 0
+        finished = out.episode_length > 0
         metrics = {
             "explained_variance": 1 - jnp.var(returns - traj.value) / (jnp.var(returns) + 1e-8),
             "episodes": finished.sum(),
-            "episode_return_sum": jnp.where(finished, traj.episode_return, 0.0).sum()}
-        runner = runner._replace(key=key, obs_stats=update_obs_stats(stats, traj.obs))
+            "episode_return_sum": jnp.where(finished, out.episode_return, 0.0).sum()}
+        runner = runner._replace(key=key, obs_stats=common.update_obs_stats(stats, traj.obs))
         return runner, batch, metrics
 
     def learn(params: dict, opt_state: AdamState, batch: Batch, key: jax.Array):
@@ -607,7 +534,7 @@ def make_train(cfg: Config) -> Trainer:
 
     def deterministic_policy(policy, obs, _key):
         actor, stats = policy
-        mean, _ = policy_mean_std(actor, normalize_obs(stats, obs), cfg)
+        mean, _ = policy_mean_std(actor, common.normalize_obs(stats, obs), cfg)
         return jnp.clip(mean, -1.0, 1.0)
 
     evaluate_policy = common.make_evaluator(eval_env, deterministic_policy)
@@ -615,248 +542,18 @@ def make_train(cfg: Config) -> Trainer:
     def evaluate(runner: RunnerState, key: jax.Array) -> dict:
         return evaluate_policy((runner.params["actor"], runner.obs_stats), key)
 
-    return Trainer(cfg, env, hidden, init, collect, learn, train_chunk, evaluate)
-
-
-def all_finite(tree: Any) -> bool:
-    return all(bool(jnp.isfinite(x).all()) for x in jax.tree_util.tree_leaves(tree)
-               if jnp.issubdtype(x.dtype, jnp.floating))
-
-
-def check_finite(metrics: dict, runner: RunnerState, env_steps: int, run_dir: Path) -> None:
-    """Stop the run, naming the step and what went bad, before anything is saved."""
-    bad = sorted(k for k, v in metrics.items() if not np.isfinite(v).all())
-    if not all_finite(runner.params):
-        bad.append("parameters")
-    if bad:
-        raise FloatingPointError(f"non-finite {', '.join(bad)} in the chunk ending at env step "
-                                 f"{env_steps:,}; the last good checkpoint is kept in {run_dir}")
-
-
-def run_config(cfg: Config, trainer: Trainer) -> dict:
-    """What config.json records: every flag plus the derived model, width and counts."""
-    sizes = trainer.env.obs_size, trainer.env.action_size, trainer.hidden, cfg
-    policy, value = network_sizes(*sizes)
-    knots = policy + value - sum(network_sizes(*sizes, knots=False))
-    return {**dataclasses.asdict(cfg), "model": model_name(cfg), "hidden": trainer.hidden,
-            "policy_params": policy, "value_params": value, "knot_params": knots}
-
-
-# Flags that may differ when a run is resumed: where it lives and how long it goes on.
-RESUMABLE_CHANGES = ("run_dir", "total_steps")
-
-
-def resume_config(run_dir: Path, overrides: dict) -> Config:
-    """The saved Config of run_dir, with the explicitly given flags checked against it."""
-    path = run_dir / "config.json"
-    if not path.exists():
-        raise common.CheckpointError(f"cannot resume: {path} does not exist")
-    saved = json.loads(path.read_text())
-    names = {f.name for f in dataclasses.fields(Config)}
-    derived = {"model", "hidden", "policy_params", "value_params", "knot_params"}
-    if saved.get("model") is None or not set(saved) - derived <= names:
-        raise common.CheckpointError(f"cannot resume: {run_dir} was written by another model "
-                                     f"({saved.get('model')}), not by this file")
-    cfg = Config(**{k: saved[k] for k in names if k in saved})
-    if saved["model"] != model_name(cfg):
-        raise common.CheckpointError(f"cannot resume: {run_dir} holds a {saved['model']} run")
-    for name, value in overrides.items():
-        if name not in RESUMABLE_CHANGES and value != getattr(cfg, name):
-            raise ValueError(f"--{name.replace('_', '-')} {value} differs from the resumed run's "
-                             f"{getattr(cfg, name)}; only {', '.join(RESUMABLE_CHANGES)} may change")
-    return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if k in RESUMABLE_CHANGES},
-                               run_dir=str(run_dir))
-
-
-def seed_sharding(cfg: Config, runner: RunnerState) -> tuple[Any, Any]:
-    """(runner sharding, replicated sharding): how the (seeds, ...) state lies on the devices.
-
-    With several devices the seed axis is split over them when it divides evenly, else (one
-    seed) the env axis is; the rest is replicated. jit then runs each shard where it lies,
-    and XLA inserts the gradient all-reduce where envs are split: no hand-written collectives.
-    """
-    devices = jax.devices()
-    mesh = jax.sharding.Mesh(np.array(devices), ("devices",))
-    spec = jax.sharding.PartitionSpec
-    replicated = jax.sharding.NamedSharding(mesh, spec())
-    all_replicated = jax.tree_util.tree_map(lambda _: replicated, runner)
-    if len(devices) == 1:
-        return all_replicated, replicated
-    if cfg.num_seeds % len(devices) == 0:
-        split = jax.sharding.NamedSharding(mesh, spec("devices"))
-        return jax.tree_util.tree_map(lambda _: split, runner), replicated
-    if cfg.num_seeds == 1 and cfg.num_envs % len(devices) == 0:
-        by_env = jax.sharding.NamedSharding(mesh, spec(None, "devices"))
-
-        def env_leaf(x):  # (seed, env, ...) leaves are split on the env axis
-            return by_env if x.ndim >= 2 and x.shape[1] == cfg.num_envs else replicated
-
-        return all_replicated._replace(env_state=jax.tree_util.tree_map(env_leaf, runner.env_state),
-                                       obs=env_leaf(runner.obs)), replicated
-    raise ValueError(f"--num-seeds {cfg.num_seeds} and --num-envs {cfg.num_envs} cannot be "
-                     f"split over {len(devices)} devices")
-
-
-def init_runners(trainer: Trainer) -> RunnerState:
-    """Runner states of all seeds stacked on a leading axis: seed s uses PRNGKey(seed + s)."""
-    cfg = trainer.cfg
-    keys = jnp.stack([jax.random.PRNGKey(cfg.seed + s) for s in range(cfg.num_seeds)])
-    return jax.jit(jax.vmap(trainer.init))(keys)
-
-
-def train(cfg: Config, resume: bool = False) -> tuple[RunnerState, Path]:
-    """The Python loop between evaluations: train a chunk, evaluate, checkpoint, log.
-
-    All seeds run in one jitted program (vmap). With resume, the run continues from
-    RUN_DIR/checkpoint.npz (params, optimiser states, normalisers, env states, rngs and
-    metrics so far), so it ends exactly as if uninterrupted. In a multi-host run every
-    process computes and process 0 alone writes files and console lines.
-    """
-    trainer = make_train(cfg)
-    cfg = trainer.cfg
-    main = common.is_main_process()
-    log = print if main else (lambda *args, **kwargs: None)
-    seeds = [cfg.seed + s for s in range(cfg.num_seeds)]
-    runner = init_runners(trainer)
-    config = run_config(cfg, trainer)
-    history: list[dict] = []
-    if resume:
-        run_dir = Path(cfg.run_dir)
-        runner, meta = common.load_checkpoint(run_dir / "checkpoint.npz", runner)
-        if meta.get("model") != config["model"]:
-            raise common.CheckpointError(f"checkpoint {run_dir / 'checkpoint.npz'} is from "
-                                         f"{meta.get('model')}, not {config['model']}")
-        history = meta["metrics"]
-        if main:
-            common.write_metrics(run_dir, history)
-    elif main:
-        run_dir = common.create_run_dir(cfg.run_dir or default_run_dir(cfg), config)
-    else:
-        run_dir = Path(cfg.run_dir)
-    done_chunks = len(history) // cfg.num_seeds
-    steps_per_chunk = cfg.iterations_per_chunk * cfg.batch_size
-    total = cfg.num_chunks * steps_per_chunk
-    log(f"{config['model']}-RPO on {trainer.env.name}: hidden {trainer.hidden}, policy "
-        f"{config['policy_params']:,} params, value {config['value_params']:,} params"
-        + (f" (knots {config['knot_params']:,} of them)" if config["knot_params"] else ""))
-    log(f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs x {cfg.unroll_length} steps per batch; "
-        f"{cfg.num_chunks} chunks of {steps_per_chunk:,} steps = {total:,} steps per seed on "
-        f"{jax.device_count()} device(s); run dir {run_dir}"
-        + (f"; resuming after chunk {done_chunks}" if resume else ""))
-
-    sharding, replicated = seed_sharding(cfg, runner)
-    runner = common.put_global(runner, sharding)
-    eval_keys = jnp.stack([jax.random.PRNGKey(s + 1_000_003) for s in seeds])
-
-    def chunk_eval_keys(chunk: int):
-        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, chunk)
-        return common.put_global(keys, sharding.key)  # laid out like the seeds' own keys
-
-    start = time.time()
-    train_chunk = jax.jit(jax.vmap(trainer.train_chunk), out_shardings=(sharding, replicated)
-                          ).lower(runner).compile()
-    evaluate = jax.jit(jax.vmap(trainer.evaluate), out_shardings=replicated
-                       ).lower(runner, chunk_eval_keys(0)).compile()
-    compile_seconds = time.time() - start
-    log(f"compiled in {compile_seconds:.1f}s")
-
-    progress = common.Progress(total * cfg.num_seeds,
-                               start_step=done_chunks * steps_per_chunk * cfg.num_seeds)
-    for chunk in range(done_chunks, cfg.num_chunks):
-        chunk_start = time.time()
-        runner, metrics = train_chunk(runner)
-        env_steps = (chunk + 1) * steps_per_chunk
-        metrics = common.fetch(metrics)
-        eval_start = time.time()
-        stats = common.fetch(evaluate(runner, chunk_eval_keys(chunk)))
-        timing = {"train_seconds": eval_start - chunk_start, "eval_seconds": time.time() - eval_start}
-        host_runner = common.fetch(common.resume_state(runner))  # what a checkpoint keeps
-        check_finite(metrics, host_runner, env_steps, run_dir)
-        sps = progress.sps(env_steps * cfg.num_seeds)
-        records = [{"seed": seed, "env_steps": env_steps, "wall_time": time.time() - start,
-                    "sps": sps, "compile_seconds": compile_seconds, **timing,
-                    "learning_rate": cfg.learning_rate, "device": jax.devices()[0].device_kind,
-                    **{k: common.plain(v[s]) for k, v in {**stats, **metrics}.items()}}
-                   for s, seed in enumerate(seeds)]
-        history.extend(records)
-        if main:
-            common.save_checkpoint(run_dir / "checkpoint.npz", host_runner,
-                                   {"env_steps": env_steps, "model": config["model"],
-                                    "config": dataclasses.asdict(cfg), "metrics": history})
-            for record in records:
-                common.append_metrics(run_dir, record)
-        returns = np.array([r["eval_return_mean"] for r in records])
-        log(progress.line(env_steps * cfg.num_seeds, float(returns.mean()),
-                          float(returns.std())), flush=True)
-        if cfg.num_seeds > 1:
-            for record in records:
-                log(f"    seed {record['seed']}: eval return {record['eval_return_mean']:.2f}"
-                    f" ± {record['eval_return_std']:.2f}")
-    if main:
-        common.plot_runs([str(run_dir)], run_dir / "learning_curve.png")
-    log(f"done in {common.format_seconds(time.time() - start)}; wrote {run_dir}")
-    return runner, run_dir
-
-
-def default_run_dir(cfg: Config) -> str:
-    return f"runs/{model_name(cfg).lower()}-{cfg.task}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return Trainer(cfg, env, hidden, model_name(cfg), sizes, init, collect, learn, train_chunk,
+                   evaluate)
 
 
 # =============================================================================================
-# CLI
+# Command line: common.run_main parses the Config's flags, starts or resumes, and runs the
+# eval/checkpoint/log loop around train_chunk (the same harness for every rpo_*.py file)
 # =============================================================================================
-
-
-class OneLineParser(argparse.ArgumentParser):
-    def error(self, message):  # one clear line and exit code 2, no usage dump
-        self.exit(2, f"error: {message} (see --help)\n")
-
-
-def parse_args(argv: list[str] | None = None) -> tuple[Config, dict, str | None, bool]:
-    """(config, the flags given explicitly, --resume RUN_DIR or None, --distributed)."""
-    argv = sys.argv[1:] if argv is None else argv
-    parser = OneLineParser(description=__doc__.split("\n\n")[0],
-                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--resume", default=None, metavar="RUN_DIR",
-                        help="continue this run from its checkpoint (its saved flags are used)")
-    parser.add_argument("--distributed", action="store_true",
-                        help="multi-host run: jax.distributed.initialize() first (see README); "
-                             "needs --run-dir or --resume on a filesystem every host sees")
-    for field in dataclasses.fields(Config):
-        flag = "--" + field.name.replace("_", "-")
-        kind = {"int": int, "float": float}.get(str(field.type).split(" ")[0], str)
-        if field.type == "bool":
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction,
-                                default=field.default, help=field.metadata["help"])
-        else:
-            parser.add_argument(flag, type=kind, default=field.default,
-                                choices=field.metadata.get("choices"), help=field.metadata["help"])
-    args = vars(parser.parse_args(argv))
-    resume, distributed = args.pop("resume"), args.pop("distributed")
-    given = {name for name in args
-             if any(a.split("=")[0] in ("--" + name.replace("_", "-"),
-                                        "--no-" + name.replace("_", "-")) for a in argv)}
-    return Config(**args), {name: args[name] for name in given}, resume, distributed
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg, given, resume, distributed = parse_args(argv)
-    try:
-        if distributed:
-            if not (resume or cfg.run_dir):  # a default name holds each host's own clock
-                raise ValueError("--distributed needs --run-dir (or --resume) on a filesystem "
-                                 "that every host sees")
-            if not resume:  # every host refuses, not process 0 alone (the others would hang)
-                common.refuse_existing_run_dir(cfg.run_dir)
-            common.init_distributed()
-        if resume:
-            cfg = resume_config(Path(resume), given)
-        validate(cfg)
-        train(cfg, resume=bool(resume))
-    except (ValueError, FileExistsError, common.CheckpointError, FloatingPointError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    return 0
+    return common.run_main(Config, make_train, __doc__.split("\n\n")[0], argv)
 
 
 if __name__ == "__main__":

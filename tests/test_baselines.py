@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import BSpline
 
+import common
 import rpo_kan
 import rpo_sinekan
 import rpo_trukan
@@ -99,13 +100,11 @@ def test_parameter_counts_fit_the_paper_budgets(module):
     assert 46_000 <= policy <= 54_000 and 35_000 <= value <= 41_000, (hidden, policy, value)
 
 
-CORE = ["count_params", "network_sizes", "choose_hidden", "ObsStats", "init_obs_stats",
-        "update_obs_stats", "normalize_obs", "scale_rewards", "policy_mean_std", "value_fn", "gaussian_log_prob",
+CORE = ["network_sizes", "choose_hidden", "policy_mean_std", "value_fn", "gaussian_log_prob",
         "gaussian_entropy", "rpo_noise", "gae_advantages", "clipped_policy_loss",
         "clipped_value_loss", "Batch", "rpo_loss", "AdamState", "adamw_init", "adamw_update",
         "param_groups", "clip_by_global_norm", "RunnerState", "Transition", "Trainer",
-        "make_train", "all_finite", "check_finite", "seed_sharding", "init_runners", "run_config", "resume_config", "train",
-        "default_run_dir", "OneLineParser", "parse_args", "main", "validate"]
+        "make_train", "validate", "main"]
 
 
 @pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan])
@@ -136,7 +135,7 @@ def test_end_to_end_writes_finite_metrics_and_a_checkpoint(module, tmp_path):
     cfg = module.Config(task="CartpoleBalance", num_envs=8, num_eval_envs=2, unroll_length=8,
                         num_minibatches=4, accumulate=2, update_epochs=1, eval_every=64,
                         total_steps=128, run_dir=str(tmp_path / "run"))
-    runner, run_dir = module.train(cfg)
+    runner, run_dir = common.train(module.make_train(cfg))
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["env_steps"] for r in records] == [64, 128]
     for record in records:

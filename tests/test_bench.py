@@ -13,7 +13,7 @@ def test_bench_tiny_writes_every_section(tmp_path, capsys):
     assert set(report["network"]) == {"TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN",
                                       "MLP (h=180)"}
     counts = [row["params"] for row in report["network"].values()]
-    assert max(counts) - min(counts) < 0.05 * max(counts), "networks of comparable size"
+    assert all(abs(c / 50_000 - 1) < 0.05 for c in counts), "each of the paper's policy budget"
     table = capsys.readouterr().out
     assert "env only (as training)" in table and "MLP (h=180) (net only)" in table
     # --resume on the same device, task and size keeps what was measured instead of redoing it

@@ -31,7 +31,7 @@ def finished_run(tmp_path_factory):
     """An uninterrupted small run: its directory and final runner state."""
     run_dir = tmp_path_factory.mktemp("runs") / "full"
     assert R.main(SMALL + ["--run-dir", str(run_dir)]) == 0
-    like = R.init_runners(R.make_train(R.parse_args(SMALL)[0]))
+    like = common.init_runners(R.make_train(common.parse_args(R.Config, SMALL)[0]))
     return run_dir, R.RunnerState(*common_load(run_dir, like))
 
 
@@ -245,7 +245,7 @@ def test_two_hosts_with_distributed_match_the_single_process_run(tmp_path):
         "process 0 alone prints (gloo's own lines aside)"
     assert single.returncode == 0, outputs[2][1][-2000:]
     _same(_records(tmp_path / "multi"), _records(tmp_path / "single"))
-    like = R.init_runners(R.make_train(R.parse_args(args)[0]))
+    like = common.init_runners(R.make_train(common.parse_args(R.Config, args)[0]))
     chex.assert_trees_all_close(common_load(tmp_path / "multi", like).params,
                                 common_load(tmp_path / "single", like).params, rtol=1e-5, atol=1e-6)
 

@@ -247,13 +247,13 @@ def test_rpo_loss_against_hand_computed_values(perturb):
 def test_obs_stats_merge_matches_numpy_mean_and_variance():
     rng = np.random.default_rng(9)
     chunks = [rng.normal(3.0, 2.0, (n, 4)).astype(np.float32) for n in (5, 17, 40)]
-    stats = R.init_obs_stats(4)
+    stats = common.init_obs_stats(4)
     for chunk in chunks:
-        stats = R.update_obs_stats(stats, jnp.asarray(chunk))
+        stats = common.update_obs_stats(stats, jnp.asarray(chunk))
     everything = np.concatenate(chunks)
     np.testing.assert_allclose(stats.mean, everything.mean(0), rtol=1e-5)
     np.testing.assert_allclose(stats.m2 / stats.count, everything.var(0), rtol=1e-4)
-    normalized = R.normalize_obs(stats, jnp.asarray(everything))
+    normalized = common.normalize_obs(stats, jnp.asarray(everything))
     np.testing.assert_allclose(normalized.mean(0), 0.0, atol=1e-4)
 
 
@@ -261,8 +261,8 @@ def test_end_to_end_on_humanoid_stand_writes_finite_metrics_and_a_checkpoint(tmp
     cfg = R.Config(task="stand", num_envs=8, num_eval_envs=2, unroll_length=8,
                    num_minibatches=4, accumulate=2, update_epochs=1, eval_every=64,
                    total_steps=128, run_dir=str(tmp_path / "run"))
-    initial = R.init_runners(R.make_train(cfg))
-    runner, run_dir = R.train(cfg)
+    initial = common.init_runners(R.make_train(cfg))
+    runner, run_dir = common.train(R.make_train(cfg))
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["env_steps"] for r in records] == [64, 128]
     for record in records:
@@ -285,7 +285,7 @@ def test_learns_cartpole_swingup_well_above_a_random_policy(tmp_path):
                    num_minibatches=8, accumulate=1, update_epochs=4, hidden=16,
                    learning_rate=1e-3, total_steps=400_000, eval_every=200_000,
                    run_dir=str(tmp_path / "run"))
-    _, run_dir = R.train(cfg)
+    _, run_dir = common.train(R.make_train(cfg))
     trained = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[-1])
     env = common.make_env("CartpoleSwingup", num_envs=64)
     random_policy = lambda _, obs, key: jax.random.uniform(  # noqa: E731
@@ -371,7 +371,7 @@ def test_a_truncated_step_bootstraps_from_the_final_obs_not_the_reset_obs(rollou
     for t in range(T):
         state, out = step(state, jnp.clip(actions[t], -1.0, 1.0))
         outs.append(jax.device_get(out))
-    value = lambda obs: np.asarray(R.value_fn(critic, R.normalize_obs(runner.obs_stats, obs), cfg))  # noqa: E731
+    value = lambda obs: np.asarray(R.value_fn(critic, common.normalize_obs(runner.obs_stats, obs), cfg))  # noqa: E731
     reward = np.stack([o.reward for o in outs])
     truncated = np.stack([o.truncated for o in outs])
     assert truncated.sum() >= N and not np.stack([o.terminated for o in outs]).any()
@@ -402,9 +402,9 @@ def test_scale_rewards_matches_a_numpy_loop_over_episodes_ending_mid_rollout():
     rollouts = [rng.uniform(0, 1, (6, 4)).astype(np.float32) for _ in range(3)]
     dones = [rng.random((6, 4)) < 0.25 for _ in range(3)]
     assert any(d[1:-1].any() for d in dones)
-    stats, discounted, ours = R.init_obs_stats(1), jnp.zeros(4), []
+    stats, discounted, ours = common.init_obs_stats(1), jnp.zeros(4), []
     for rewards, done in zip(rollouts, dones):
-        stats, discounted, scaled = R.scale_rewards(stats, discounted, jnp.asarray(rewards),
+        stats, discounted, scaled = common.scale_rewards(stats, discounted, jnp.asarray(rewards),
                                                     jnp.asarray(done), 0.97)
         ours.append(scaled)
     expected, running = numpy_normalize_rewards(rollouts, dones, 0.97)
