@@ -16,9 +16,11 @@ import json
 import statistics
 import sys
 import time
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import brax_ppo
 import common
@@ -71,32 +73,62 @@ def mlp_width(params: int, obs: int, out: int) -> int:
     return min(range(4, 2048), key=lambda h: abs(obs * h + h * h + h * out + 2 * h + out - params))
 
 
-def network_cost(batch: int, repeats: int) -> dict:
-    """Forward + backward of each actor (67 obs -> 42 outputs) on one batch, in ms."""
-    x = jax.random.normal(jax.random.PRNGKey(0), (batch, 67))
-    results = {}
-    for name, (module, overrides) in MODELS.items():
-        cfg = dataclasses.replace(module.Config(task="walk"), **overrides).resolved()
-        hidden = module.choose_hidden(67, 21, cfg)
-        params = module.init_network(jax.random.PRNGKey(1), 67, 42, hidden, cfg)
-        loss = lambda p, x, m=module, c=cfg: (m.apply_network(p, x, c) ** 2).mean()  # noqa: E731
-        _, seconds = timed(jax.grad(loss), params, x, repeats=repeats)
-        weights = common.count_params(params, module.KNOT_LEAVES)  # knots come on top
-        results[name] = {"ms": 1e3 * seconds, "params": weights,
-                         "knot_params": common.count_params(params) - weights}
-    count = results["TruKAN-Fixed"]["params"]
-    h = mlp_width(count, 67, 42)
-    sizes = [67, h, h, 42]
-    mlp = [(jnp.zeros((a, b)) + 0.01, jnp.zeros(b)) for a, b in zip(sizes[:-1], sizes[1:])]
+# The actors the network section times: the four models and per-output learnable knots.
+NETWORKS = {**MODELS, "TruKAN per-output": (rpo_trukan, {"learnable_knots": True,
+                                                         "knots": "per-output"})}
 
-    def mlp_loss(p, x):
-        for i, (w, b) in enumerate(p):
+
+def tanh_mlp(sizes: list[int]) -> tuple[list, Callable]:
+    """(params, apply) of a tanh MLP with these layer sizes: the cost every KAN is held to."""
+    params = [(jnp.zeros((a, b)) + 0.01, jnp.zeros(b)) for a, b in zip(sizes[:-1], sizes[1:])]
+
+    def apply(params, x):
+        for i, (w, b) in enumerate(params):
             x = x @ w + b
-            x = jnp.tanh(x) if i < 2 else x
-        return (x ** 2).mean()
+            x = jnp.tanh(x) if i < len(params) - 1 else x
+        return x
 
-    _, seconds = timed(jax.grad(mlp_loss), mlp, x, repeats=repeats)
-    results[f"MLP (h={h})"] = {"ms": 1e3 * seconds, "params": common.count_params(mlp)}
+    return params, apply
+
+
+def network_cost(batch: int, repeats: int) -> dict:
+    """Forward + backward of every actor (67 obs -> 42 outputs) and of tanh MLPs of the policy
+    and value budgets (-> 42 and -> 1) on one batch, in ms.
+
+    A noisy machine drifts, so the networks take turns within every repeat (round robin, in
+    a new random order each round) and each is reported by its median and 10-90% range, and by the median over repeats of its
+    time divided by the policy-budget MLP's time in the same repeat."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (batch, 67))
+    nets = {}
+    for name, (module, overrides) in NETWORKS.items():
+        cfg = dataclasses.replace(module.Config(task="walk"), **overrides).resolved()
+        params = module.init_network(jax.random.PRNGKey(1), 67, 42,
+                                     module.choose_hidden(67, 21, cfg), cfg)
+        weights = common.count_params(params, module.KNOT_LEAVES)  # knots come on top
+        nets[name] = (params, functools.partial(module.apply_network, cfg=cfg),
+                      {"params": weights, "knot_params": common.count_params(params) - weights})
+    for budget, out in ((nets["TruKAN-Fixed"][2]["params"], 42), (38_000, 1)):
+        h = mlp_width(budget, 67, out)
+        params, apply = tanh_mlp([67, h, h, out])
+        nets[f"MLP h={h} ->{out}"] = (params, apply, {"params": common.count_params(params)})
+    mlp = next(name for name in nets if name.startswith("MLP"))
+    compiled = {name: jax.jit(jax.grad(lambda p, x, f=apply: (f(p, x) ** 2).mean())
+                              ).lower(params, x).compile()
+                for name, (params, apply, _) in nets.items()}
+    seconds = {name: [] for name in nets}
+    order = np.random.default_rng(0)
+    for _ in range(repeats + 1):  # the first round warms up and is dropped
+        for name in order.permutation(list(compiled)):  # no network always follows another
+            start = time.perf_counter()
+            jax.block_until_ready(compiled[name](nets[name][0], x))
+            seconds[name].append(time.perf_counter() - start)
+    results = {}
+    for name, times in seconds.items():
+        ms = 1e3 * np.array(times[1:])
+        ratio = ms / (1e3 * np.array(seconds[mlp][1:]))
+        results[name] = {"ms": float(np.median(ms)), "ms_p10": float(np.percentile(ms, 10)),
+                         "ms_p90": float(np.percentile(ms, 90)), "x_mlp": float(np.median(ratio)),
+                         **nets[name][2]}
     return results
 
 
@@ -168,7 +200,7 @@ def print_table(report: dict) -> None:
              if name not in report.get("trainers", {})]
     print(f"{report['device']}, {common.resolve_task(report['task'])}, {report['num_envs']} envs")
     print(f"{'what':<30}{'steps/s':>11}{'x env':>7}{'x Brax':>8}{'compile s':>10}{'net ms':>8}"
-          f"{'params':>8}")
+          f"{'(10-90%)':>16}{'x MLP':>7}{'params':>8}")
     for name, speed, net in rows:
         cells = [f"{name:<30}"]
         if speed:
@@ -178,7 +210,9 @@ def print_table(report: dict) -> None:
         else:
             cells += [f"{'':>11}{'':>7}{'':>8}{'':>10}"]
         if net:
-            cells += [f"{net['ms']:>8.2f}", f"{net['params']:>8,}"]
+            spread = f"({net['ms_p10']:.1f}-{net['ms_p90']:.1f})"
+            cells += [f"{net['ms']:>8.2f}", f"{spread:>16}", f"{net['x_mlp']:>7.2f}",
+                      f"{net['params']:>8,}"]
         print("".join(cells))
     if "phases" in report:
         ph = report["phases"]

@@ -450,8 +450,7 @@ def make_train(cfg: Config) -> Trainer:
         }
         env_state, obs = env.reset(env_key, stagger=True)
         return RunnerState(params, adamw_init(params), common.init_obs_stats(env.obs_size),
-                           common.init_obs_stats(1), jnp.zeros(cfg.num_envs),
-                           env_state, obs, key)
+                           common.init_obs_stats(1), jnp.zeros(cfg.num_envs), env_state, obs, key)
 
     def env_step(runner: RunnerState, key: jax.Array):
         obs = common.normalize_obs(runner.obs_stats, runner.obs)
@@ -555,8 +554,7 @@ def make_train(cfg: Config) -> Trainer:
 
 
 # =============================================================================================
-# Command line: common.run_main parses the Config's flags, starts or resumes, and runs the
-# eval/checkpoint/log loop around train_chunk (the same harness for every rpo_*.py file)
+# Command line: common.run_main (flags, start or resume, the eval/checkpoint/log loop)
 # =============================================================================================
 
 

@@ -168,15 +168,26 @@ def knots_from_logits(logits: jax.Array, cfg: Config) -> jax.Array:
     return cfg.knot_low + (cfg.knot_high - cfg.knot_low) * jnp.cumsum(gaps, axis=-1)[..., :-1]
 
 
-def trukan_basis(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
-    """x (B, I), knots (I, K) or (I, O, K) -> basis (B, I, k+1+K) or (B, I, O, k+1+K).
+def power_terms(x: jax.Array, order: int) -> jax.Array:
+    """x (...) -> (..., k+1): x^0..x^k by repeated products (x ** arange(k+1), an array of
+    exponents, lowers to exp and log and costs 3x the forward pass)."""
+    terms = [jnp.ones_like(x)]
+    for _ in range(order):
+        terms.append(terms[-1] * x)
+    return jnp.stack(terms, axis=-1)
 
-    Terms x^0..x^k followed by the truncated powers relu(x - t_j)^k.
-    """
-    if knots.ndim == 3:
-        x = x[:, :, None]  # per-output knots: one basis per (input, output) edge
-    powers = x[..., None] ** jnp.arange(order + 1)
-    truncated = jax.nn.relu(x[..., None] - knots) ** order
+
+def truncated_terms(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
+    """x (B, I), knots (I, K) or (I, O, K) -> relu(x - t_j)^k, (B, I, K) or (B, I, O, K)."""
+    x = x[:, :, None] if knots.ndim == 2 else x[:, :, None, None]
+    return jax.nn.relu(x - knots) ** order  # an int exponent: multiplications
+
+
+def trukan_basis(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
+    """x (B, I), knots (I, K) or (I, O, K) -> [x^0..x^k, relu(x - t_j)^k] per edge,
+    (B, I, k+1+K) or (B, I, O, k+1+K)."""
+    truncated = truncated_terms(x, knots, order)
+    powers = power_terms(x[:, :, None] if knots.ndim == 3 else x, order)
     powers = jnp.broadcast_to(powers, truncated.shape[:-1] + powers.shape[-1:])
     return jnp.concatenate([powers, truncated], axis=-1)
 
@@ -215,10 +226,14 @@ def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
     """y_o = sum_i phi_io(x_i) + b_o, one contraction over (input, basis)."""
     if cfg.layer_norm:
         x = layer_norm(x, layer["ln_scale"], layer["ln_bias"])
-    basis = trukan_basis(x, layer_knots(layer, cfg), cfg.order)
-    if basis.ndim == 3:
-        return jnp.einsum("bif,iof->bo", basis, layer["coef"]) + layer["bias"]
-    return jnp.einsum("biof,iof->bo", basis, layer["coef"]) + layer["bias"]
+    knots, k = layer_knots(layer, cfg), cfg.order
+    if knots.ndim == 2:  # shared knots: one (B, I, k+1+K) basis, one contraction
+        return jnp.einsum("bif,iof->bo", trukan_basis(x, knots, k), layer["coef"]) + layer["bias"]
+    # Per-output knots: x^0..x^k are the same for every output, so only the truncated terms
+    # are built per edge (B, I, O, K); the powers stay (B, I, k+1).
+    powers = jnp.einsum("bid,iod->bo", power_terms(x, k), layer["coef"][..., :k + 1])
+    truncated = jnp.einsum("biok,iok->bo", truncated_terms(x, knots, k), layer["coef"][..., k + 1:])
+    return powers + truncated + layer["bias"]
 
 
 def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
@@ -469,8 +484,7 @@ def make_train(cfg: Config) -> Trainer:
         }
         env_state, obs = env.reset(env_key, stagger=True)
         return RunnerState(params, adamw_init(params), common.init_obs_stats(env.obs_size),
-                           common.init_obs_stats(1), jnp.zeros(cfg.num_envs),
-                           env_state, obs, key)
+                           common.init_obs_stats(1), jnp.zeros(cfg.num_envs), env_state, obs, key)
 
     def env_step(runner: RunnerState, key: jax.Array):
         obs = common.normalize_obs(runner.obs_stats, runner.obs)
@@ -574,8 +588,7 @@ def make_train(cfg: Config) -> Trainer:
 
 
 # =============================================================================================
-# Command line: common.run_main parses the Config's flags, starts or resumes, and runs the
-# eval/checkpoint/log loop around train_chunk (the same harness for every rpo_*.py file)
+# Command line: common.run_main (flags, start or resume, the eval/checkpoint/log loop)
 # =============================================================================================
 
 

@@ -11,11 +11,14 @@ def test_bench_tiny_writes_every_section(tmp_path, capsys):
     report = json.loads(out.read_text())
     assert report["env_only"]["sps"] > 0 and report["env_only_lockstep"]["sps"] > 0
     assert set(report["network"]) == {"TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN",
-                                      "MLP (h=180)"}
-    counts = [row["params"] for row in report["network"].values()]
-    assert all(abs(c / 50_000 - 1) < 0.05 for c in counts), "each of the paper's policy budget"
+                                      "TruKAN per-output", "MLP h=180 ->42", "MLP h=163 ->1"}
+    policies = [row for name, row in report["network"].items() if name != "MLP h=163 ->1"]
+    assert all(abs(row["params"] / 50_000 - 1) < 0.05 for row in policies), "the policy budget"
+    assert report["network"]["MLP h=180 ->42"]["x_mlp"] == 1.0  # each ratio is to this one
+    for row in report["network"].values():
+        assert row["ms_p10"] <= row["ms"] <= row["ms_p90"]
     table = capsys.readouterr().out
-    assert "env only (as training)" in table and "MLP (h=180) (net only)" in table
+    assert "env only (as training)" in table and "MLP h=180 ->42 (net only)" in table
     # --resume on the same device, task and size keeps what was measured instead of redoing it
     assert bench.main(["--tiny", "--task", "CartpoleSwingup", "--out", str(out), "--resume"]) == 0
     assert json.loads(out.read_text()) == report
