@@ -33,10 +33,10 @@ plot: install
 bench: install
 	$(BIN)/python bench.py --trainers --brax --out bench.json
 
-# The paper's grid, 5 seeds per program; rerunning resumes unfinished runs from their checkpoints.
+# The paper's grid (and the MLP control), 5 seeds per program; rerunning resumes unfinished runs from their checkpoints.
 # Then Playground's Brax PPO on HumanoidWalk at the same step budget (one sitting, no resume).
 GRID = "trukan-fixed rpo_trukan.py" "trukan-learnable rpo_trukan.py --learnable-knots" \
-       "kan rpo_kan.py" "sinekan rpo_sinekan.py"
+       "kan rpo_kan.py" "sinekan rpo_sinekan.py" "mlp rpo_mlp.py"
 reproduce: install
 	for task in walk stand run; do for model in $(GRID); do \
 	  set -- $$model; dir=results/$$1-$$task; shift; \

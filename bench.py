@@ -16,7 +16,6 @@ import json
 import statistics
 import sys
 import time
-from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +24,7 @@ import numpy as np
 import brax_ppo
 import common
 import rpo_kan
+import rpo_mlp
 import rpo_sinekan
 import rpo_trukan
 
@@ -33,6 +33,7 @@ MODELS = {
     "TruKAN-Learnable": (rpo_trukan, {"learnable_knots": True}),
     "KAN": (rpo_kan, {}),
     "SineKAN": (rpo_sinekan, {}),
+    "MLP": (rpo_mlp, {}),
 }
 
 
@@ -55,10 +56,12 @@ def env_only(task: str, num_envs: int, unroll: int, repeats: int, stagger: bool)
 
     stagger=True is the training set-up (some env resets on most steps); False runs all envs
     in lockstep, so resets happen only once per episode."""
-    env = common.make_env(task, num_envs)
+    env = common.make_env(task, num_envs, refill_every=unroll)
     state, _ = jax.jit(lambda key: env.reset(key, stagger=stagger))(jax.random.PRNGKey(0))
 
-    def rollout(state, key):
+    def rollout(state, key):  # as a trainer's: one refill of the fresh starts, unroll steps
+        state = env.refill(state)
+
         def step(state, key):
             action = jax.random.uniform(key, (num_envs, env.action_size), minval=-1, maxval=1)
             state, out = env.step(state, action)
@@ -73,27 +76,16 @@ def mlp_width(params: int, obs: int, out: int) -> int:
     return min(range(4, 2048), key=lambda h: abs(obs * h + h * h + h * out + 2 * h + out - params))
 
 
-# The actors the network section times: the four models and per-output learnable knots.
-NETWORKS = {**MODELS, "TruKAN per-output": (rpo_trukan, {"learnable_knots": True,
-                                                         "knots": "per-output"})}
-
-
-def tanh_mlp(sizes: list[int]) -> tuple[list, Callable]:
-    """(params, apply) of a tanh MLP with these layer sizes: the cost every KAN is held to."""
-    params = [(jnp.zeros((a, b)) + 0.01, jnp.zeros(b)) for a, b in zip(sizes[:-1], sizes[1:])]
-
-    def apply(params, x):
-        for i, (w, b) in enumerate(params):
-            x = x @ w + b
-            x = jnp.tanh(x) if i < len(params) - 1 else x
-        return x
-
-    return params, apply
+# The actors the network section times: the KANs and per-output learnable knots; rpo_mlp's
+# network is timed at the policy and the value budgets as the yardstick.
+NETWORKS = {**{name: MODELS[name] for name in ("TruKAN-Fixed", "TruKAN-Learnable", "KAN",
+                                               "SineKAN")},
+            "TruKAN per-output": (rpo_trukan, {"learnable_knots": True, "knots": "per-output"})}
 
 
 def network_cost(batch: int, repeats: int) -> dict:
-    """Forward + backward of every actor (67 obs -> 42 outputs) and of tanh MLPs of the policy
-    and value budgets (-> 42 and -> 1) on one batch, in ms.
+    """Forward + backward of every KAN actor (67 obs -> 42 outputs) and of rpo_mlp's tanh MLP at
+    the policy and value budgets (-> 42 and -> 1) on one batch, in ms.
 
     A noisy machine drifts, so the networks take turns within every repeat (round robin, in
     a new random order each round) and each is reported by its median and 10-90% range, and by the median over repeats of its
@@ -107,10 +99,12 @@ def network_cost(batch: int, repeats: int) -> dict:
         weights = common.count_params(params, module.KNOT_LEAVES)  # knots come on top
         nets[name] = (params, functools.partial(module.apply_network, cfg=cfg),
                       {"params": weights, "knot_params": common.count_params(params) - weights})
+    mlp_cfg = rpo_mlp.Config(task="walk").resolved()
     for budget, out in ((nets["TruKAN-Fixed"][2]["params"], 42), (38_000, 1)):
         h = mlp_width(budget, 67, out)
-        params, apply = tanh_mlp([67, h, h, out])
-        nets[f"MLP h={h} ->{out}"] = (params, apply, {"params": common.count_params(params)})
+        params = rpo_mlp.init_network(jax.random.PRNGKey(1), 67, out, h, mlp_cfg)
+        nets[f"MLP h={h} ->{out}"] = (params, functools.partial(rpo_mlp.apply_network, cfg=mlp_cfg),
+                                      {"params": common.count_params(params)})
     mlp = next(name for name in nets if name.startswith("MLP"))
     compiled = {name: jax.jit(jax.grad(lambda p, x, f=apply: (f(p, x) ** 2).mean())
                               ).lower(params, x).compile()
@@ -195,7 +189,7 @@ def print_table(report: dict) -> None:
         rows.append(("env only (lockstep)", report["env_only_lockstep"], None))
     if brax_sps:
         rows.append(("Brax PPO", report["brax_ppo"], None))
-    rows += [(name, row, report["network"][name]) for name, row in report.get("trainers", {}).items()]
+    rows += [(name, row, report["network"].get(name)) for name, row in report.get("trainers", {}).items()]
     rows += [(name + " (net only)", None, net) for name, net in report["network"].items()
              if name not in report.get("trainers", {})]
     print(f"{report['device']}, {common.resolve_task(report['task'])}, {report['num_envs']} envs")

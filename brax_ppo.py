@@ -76,8 +76,7 @@ def main(argv: list[str] | None = None) -> int:
                   "eval_return_std": float(metrics.get("eval/episode_reward_std", 0.0)),
                   "device": jax.devices()[0].device_kind}
         common.append_metrics(run_dir, record)
-        print(progress.line(int(env_steps), record["eval_return_mean"], record["eval_return_std"]),
-              flush=True)
+        print(progress.line(int(env_steps), [record]), flush=True)
 
     print(f"{MODEL} on {common.resolve_task(args.task)}: {config.num_envs} envs, "
           f"{args.total_steps:,} steps, run dir {run_dir}")

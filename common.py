@@ -55,7 +55,9 @@ class EnvState(NamedTuple):
     inner: Any  # the playground State of every env, leading axis N
     t: jax.Array  # (N,) steps taken in the current episode
     episode_return: jax.Array  # (N,) return of the current episode so far
-    key: jax.Array  # for the fresh resets of finished episodes
+    key: jax.Array  # for the fresh starts
+    pool: Any  # playground States of pool_size fresh resets (leading axis P), for the envs
+    used: jax.Array  # () pool entries handed out since the last refill
 
 
 class StepResult(NamedTuple):
@@ -73,15 +75,20 @@ class VecEnv:
     """N playground envs stepped together with auto-reset and an episode time limit.
 
     Playground's DM Control envs never terminate except on NaN physics, so every episode
-    normally ends by truncation at `episode_length` steps. Finished envs restart from a
-    fresh `env.reset` with a new key; the reset is computed only on steps where some env
-    finished (a `lax.cond`), which under a vmap over seeds becomes a select.
+    normally ends by truncation at `episode_length` steps. A finished env restarts from a fresh
+    `env.reset` with its own key, taken from a pool of pool_size fresh starts: the k-th env to
+    finish since the last `refill` takes the pool's k-th entry. So resets cost pool_size
+    `env.reset`s per refill (the trainer refills once per rollout), not a batched reset of all
+    N envs on every step where any env finishes; some DM Control resets step the physics
+    hundreds of times. If more envs finish between refills than the pool holds, the later
+    ones reuse its starts in order (make_env sizes it at twice the expected finishes plus 8).
     """
 
     name: str
     env: Any
     num_envs: int
     episode_length: int = EPISODE_LENGTH
+    pool_size: int = 8
 
     @property
     def obs_size(self) -> int:
@@ -95,13 +102,18 @@ class VecEnv:
         """Reset every env. With stagger, each env's first time limit comes after a random
         number of steps, so envs are spread over the episode instead of in lockstep."""
         key, reset_key, stagger_key = jax.random.split(key, 3)
-        with _physics_precision():
-            inner = jax.vmap(self.env.reset)(jax.random.split(reset_key, self.num_envs))
+        inner = self._resets(reset_key, self.num_envs)
         t = jnp.zeros(self.num_envs, jnp.int32)
         if stagger:
             t = jax.random.randint(stagger_key, (self.num_envs,), 0, self.episode_length)
-        state = EnvState(inner, t, jnp.zeros(self.num_envs), key)
-        return state, _finite(inner.obs)
+        state = EnvState(inner, t, jnp.zeros(self.num_envs), key, None, None)
+        return self.refill(state), _finite(inner.obs)
+
+    def refill(self, state: EnvState) -> EnvState:
+        """A new pool of pool_size fresh starts, each an env.reset with its own key."""
+        key, pool_key = jax.random.split(state.key)
+        return state._replace(key=key, pool=self._resets(pool_key, self.pool_size),
+                              used=jnp.zeros((), jnp.int32))
 
     def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
         with _physics_precision():
@@ -113,17 +125,16 @@ class VecEnv:
         done = terminated | truncated
         episode_return = state.episode_return + reward
 
-        key, reset_key = jax.random.split(state.key)
-        inner = jax.lax.cond(
-            jnp.any(done),
-            lambda: _where_tree(done, self._fresh_reset(reset_key), inner),
-            lambda: inner,
-        )
+        slot = (state.used + jnp.cumsum(done) - 1) % self.pool_size  # k-th finished: entry k
+        fresh = jax.tree_util.tree_map(lambda pool: pool[slot], state.pool)
+        inner = _where_tree(done, fresh, inner)
         new_state = EnvState(
             inner=inner,
             t=jnp.where(done, 0, t),
             episode_return=jnp.where(done, 0.0, episode_return),
-            key=key,
+            key=state.key,
+            pool=state.pool,
+            used=state.used + done.sum(),
         )
         result = StepResult(
             obs=_finite(inner.obs),
@@ -136,16 +147,23 @@ class VecEnv:
         )
         return new_state, result
 
-    def _fresh_reset(self, key: jax.Array) -> Any:
+    def _resets(self, key: jax.Array, count: int) -> Any:
         with _physics_precision():
-            return jax.vmap(self.env.reset)(jax.random.split(key, self.num_envs))
+            return jax.vmap(self.env.reset)(jax.random.split(key, count))
+
+
+def fresh_start_pool_size(num_envs: int, refill_every: int, episode_length: int) -> int:
+    """Twice the episodes expected to end between refills (each env ends one every
+    episode_length steps), plus 8 for the spread of a staggered batch."""
+    return math.ceil(2 * num_envs * refill_every / episode_length) + 8
 
 
 def make_env(task: str, num_envs: int, impl: str = "jax",
-             episode_length: int = EPISODE_LENGTH) -> VecEnv:
+             episode_length: int = EPISODE_LENGTH, refill_every: int = 1) -> VecEnv:
     """The vectorised env for `task` (stand/walk/run or any playground DM Control name).
 
     impl='jax' is pure MJX (the paper's); impl='warp' needs warp-lang and a GPU.
+    refill_every: the steps between the caller's `refill`s, which size the pool of fresh starts.
     """
     from mujoco_playground import registry
 
@@ -159,7 +177,8 @@ def make_env(task: str, num_envs: int, impl: str = "jax",
         from mujoco import mjx
 
         env._mjx_model = mjx.put_model(env.mj_model, impl=impl, device=jax.local_devices()[0])
-    return VecEnv(name=name, env=env, num_envs=num_envs, episode_length=episode_length)
+    return VecEnv(name=name, env=env, num_envs=num_envs, episode_length=episode_length,
+                  pool_size=fresh_start_pool_size(num_envs, refill_every, episode_length))
 
 
 def _physics_precision():
@@ -352,13 +371,20 @@ class Progress:
         self.start_step = start_step
         self.start_time = time.time()
 
-    def line(self, env_steps: int, eval_mean: float, eval_std: float) -> str:
+    def line(self, env_steps: int, records: list[dict]) -> str:
+        """records: one eval record per seed. With one seed the ± is the spread of its
+        evaluation episodes; with several it is the spread of the seeds' mean returns."""
         sps = self.sps(env_steps)
-        # no steps yet (Brax PPO's first eval comes before any training): no rate, no ETA
+        # no steps yet (the step-0 eval, Brax PPO's first eval): no rate, no ETA
         eta = format_seconds((self.total_steps - env_steps) / sps) if sps > 0 else "?"
         pct = 100.0 * env_steps / self.total_steps
+        returns = np.array([r["eval_return_mean"] for r in records])
+        if len(records) == 1:
+            spread = f"± {records[0].get('eval_return_std', 0.0):.2f} over episodes"
+        else:
+            spread = f"± {returns.std():.2f} over {len(records)} seeds"
         return (f"[{pct:5.1f}%] steps {env_steps:>12,} | {sps:>9,.0f} SPS | "
-                f"ETA {eta} | eval return {eval_mean:8.2f} ± {eval_std:.2f}")
+                f"ETA {eta} | eval return {returns.mean():8.2f} {spread}")
 
     def sps(self, env_steps: int) -> float:
         return (env_steps - self.start_step) / max(time.time() - self.start_time, 1e-9)
@@ -703,8 +729,8 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
         run_dir = create_run_dir(cfg.run_dir or default_run_dir(trainer), config)
     else:
         run_dir = Path(cfg.run_dir)
-    done_chunks = len(history) // cfg.num_seeds
     steps_per_chunk = cfg.iterations_per_chunk * cfg.batch_size
+    done_chunks = history[-1]["env_steps"] // steps_per_chunk if history else 0
     chunks = num_chunks(cfg)
     total = chunks * steps_per_chunk
     log(f"{config['model']}-RPO on {trainer.env.name}: hidden {trainer.hidden}, policy "
@@ -719,8 +745,8 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
     runner = put_global(runner, sharding)
     eval_keys = jnp.stack([jax.random.PRNGKey(s + 1_000_003) for s in seeds])
 
-    def chunk_eval_keys(chunk: int):
-        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, chunk)
+    def chunk_eval_keys(chunks_done: int):
+        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, chunks_done)
         return put_global(keys, sharding.key)  # laid out like the seeds' own keys
 
     start = time.time()
@@ -733,14 +759,13 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
 
     progress = Progress(total * cfg.num_seeds,
                         start_step=done_chunks * steps_per_chunk * cfg.num_seeds)
-    for chunk in range(done_chunks, chunks):
-        chunk_start = time.time()
-        runner, metrics = train_chunk(runner)
-        env_steps = (chunk + 1) * steps_per_chunk
-        metrics = fetch(metrics)
+
+    def evaluate_and_save(runner, chunks_done: int, metrics: dict, train_seconds: float):
+        """Evaluate, check, checkpoint and log the state after chunks_done chunks."""
+        env_steps = chunks_done * steps_per_chunk
         eval_start = time.time()
-        stats = fetch(evaluate(runner, chunk_eval_keys(chunk)))
-        timing = {"train_seconds": eval_start - chunk_start, "eval_seconds": time.time() - eval_start}
+        stats = fetch(evaluate(runner, chunk_eval_keys(chunks_done)))
+        timing = {"train_seconds": train_seconds, "eval_seconds": time.time() - eval_start}
         host_runner = fetch(resume_state(runner))  # what a checkpoint keeps
         check_finite(metrics, host_runner, env_steps, run_dir)
         sps = progress.sps(env_steps * cfg.num_seeds)
@@ -756,13 +781,22 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
                              "config": dataclasses.asdict(cfg), "metrics": history})
             for record in records:
                 append_metrics(run_dir, record)
-        returns = np.array([r["eval_return_mean"] for r in records])
-        log(progress.line(env_steps * cfg.num_seeds, float(returns.mean()),
-                          float(returns.std())), flush=True)
+        log(progress.line(env_steps * cfg.num_seeds, records), flush=True)
         if cfg.num_seeds > 1:
             for record in records:
                 log(f"    seed {record['seed']}: eval return {record['eval_return_mean']:.2f}"
-                    f" ± {record['eval_return_std']:.2f}")
+                    f" ± {record['eval_return_std']:.2f} over its episodes")
+
+    if not history:  # the untrained policy: every curve and table starts at step 0
+        evaluate_and_save(runner, 0, {}, 0.0)
+    for chunk in range(done_chunks, chunks):
+        chunk_start = time.time()
+        runner, metrics = train_chunk(runner)
+        evaluate_and_save(runner, chunk + 1, fetch(metrics), time.time() - chunk_start)
+    first, last = (np.mean([r["eval_return_mean"] for r in history if r["env_steps"] == s])
+                   for s in (history[0]["env_steps"], history[-1]["env_steps"]))
+    log(f"eval return {first:.2f} at step {history[0]['env_steps']:,} -> {last:.2f} at step "
+        f"{history[-1]['env_steps']:,}" + (" (mean over seeds)" if cfg.num_seeds > 1 else ""))
     if main:
         plot_runs([str(run_dir)], run_dir / "learning_curve.png")
     log(f"done in {format_seconds(time.time() - start)}; wrote {run_dir}")
@@ -841,30 +875,49 @@ def aggregate(curves: list[tuple[np.ndarray, np.ndarray]]):
 
 
 def plot_runs(run_dirs: list[str], out: str | os.PathLike) -> None:
-    """One panel per task, one curve per model: mean over seeds with min-max shading."""
+    """One panel per task, one curve per model: the mean over seeds, shaded over the seeds'
+    min-max; a one-seed curve is shaded over its evaluation episodes' min-max instead."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves = load_curves(run_dirs)
+    runs = load_runs(run_dirs)
+    curves = seed_curves(runs)
     tasks = sorted({task for task, _ in curves}, key=_task_order)
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
     for ax, task in zip(axes[0], tasks):
-        for (curve_task, model), runs in sorted(curves.items()):
-            if curve_task != task:
-                continue
-            steps, mean, low, high = aggregate(runs)
-            line, = ax.plot(steps / 1e6, mean, label=f"{model} ({len(runs)} seeds)")
+        models = sorted(model for curve_task, model in curves if curve_task == task)
+        for model in models:
+            seeds = curves[(task, model)]
+            steps, mean, low, high = aggregate(seeds)
+            if len(seeds) == 1:
+                low, high = episode_range(runs[(task, model)][0], len(steps))
+            spread = "seeds" if len(seeds) > 1 else "episodes"
+            line, = ax.plot(steps / 1e6, mean,
+                            label=f"{model}: {len(seeds)} seed{'s' * (len(seeds) > 1)}, "
+                                  f"min-max over {spread}")
             ax.fill_between(steps / 1e6, low, high, color=line.get_color(), alpha=0.2)
-        ax.set_title(HUMANOID_TASKS.get(task, task))
+        title = HUMANOID_TASKS.get(task, task)
+        if len(models) == 1:
+            title = f"{models[0]}-RPO on {title}, {len(curves[(task, models[0])])} seed(s)"
+        ax.set_title(title, fontsize=10)
         ax.set_xlabel("environment steps (millions)")
-        ax.set_ylabel("eval episode return")
+        ax.set_ylabel("eval episode return (deterministic policy)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
+
+
+def episode_range(records: list[dict], length: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (min, max) return over the evaluation episodes of a one-seed run's first `length`
+    evals (the mean where a record has no min/max)."""
+    records = records[:length]
+    low = [r.get("eval_return_min", r["eval_return_mean"]) for r in records]
+    high = [r.get("eval_return_max", r["eval_return_mean"]) for r in records]
+    return np.array(low, float), np.array(high, float)
 
 
 PAPER_MODELS = ("TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN")
@@ -881,7 +934,8 @@ def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
     cells = set(curves)
     if paper_grid:
         cells |= {(task, model) for task in HUMANOID_TASKS for model in PAPER_MODELS}
-        cells.add(("walk", "Brax-PPO"))  # brax_ppo.py: the MLP reference on HumanoidWalk
+        cells |= {(task, "MLP") for task in HUMANOID_TASKS}  # rpo_mlp.py: our control
+        cells.add(("walk", "Brax-PPO"))  # brax_ppo.py: Playground's own PPO on HumanoidWalk
     for task, model in sorted(cells, key=lambda k: (_task_order(k[0]), k[1])):
         name = HUMANOID_TASKS.get(task, task)
         if (task, model) not in curves:

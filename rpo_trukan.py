@@ -2,8 +2,8 @@
 
 One self-contained file (CleanRL style): config -> network -> RPO core -> make_train -> main.
 From common.py come only the env, the evaluator and the host-side run harness (CLI,
-eval/checkpoint/log loop, resume, sharding), which is the same for every model. `rpo_kan.py` and
-`rpo_sinekan.py` are copies that differ only in the network section and its flags.
+eval/checkpoint/log loop, resume, sharding), which is the same for every model. rpo_trukan.py,
+rpo_kan.py, rpo_sinekan.py and rpo_mlp.py differ only in the network section and its flags.
 
     python rpo_trukan.py --learnable-knots --task run
 """
@@ -252,7 +252,7 @@ def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
 
 
 # =============================================================================================
-# RPO core (identical in rpo_trukan.py, rpo_kan.py, rpo_sinekan.py)
+# RPO core (identical in every rpo_*.py file)
 # =============================================================================================
 
 
@@ -466,13 +466,12 @@ def make_train(cfg: Config) -> Trainer:
     """Wire the core into scans: train_chunk runs iterations_per_chunk x (rollout, GAE, update)."""
     validate(cfg)
     cfg = cfg.resolved()
-    env = common.make_env(cfg.task, cfg.num_envs, cfg.impl, cfg.episode_length)
+    env = common.make_env(cfg.task, cfg.num_envs, cfg.impl, cfg.episode_length, cfg.unroll_length)
     eval_env = common.make_env(cfg.task, cfg.num_eval_envs, cfg.impl, cfg.episode_length)
     hidden = cfg.hidden or choose_hidden(env.obs_size, env.action_size, cfg)
     policy, value = network_sizes(env.obs_size, env.action_size, hidden, cfg)
-    weights = network_sizes(env.obs_size, env.action_size, hidden, cfg, knots=False)
-    sizes = {"policy_params": policy, "value_params": value,
-             "knot_params": policy + value - sum(weights)}
+    weights = sum(network_sizes(env.obs_size, env.action_size, hidden, cfg, knots=False))
+    sizes = {"policy_params": policy, "value_params": value, "knot_params": policy + value - weights}
     updates_per_epoch = cfg.num_minibatches // cfg.accumulate
     minibatch_size = cfg.batch_size // cfg.num_minibatches
 
@@ -528,6 +527,7 @@ def make_train(cfg: Config) -> Trainer:
     def collect(runner: RunnerState) -> tuple[RunnerState, Batch, dict]:
         """Roll out unroll_length steps of every env; GAE turns them into one flat batch."""
         key, rollout_key = jax.random.split(runner.key)
+        runner = runner._replace(env_state=env.refill(runner.env_state))
         runner, traj = jax.lax.scan(env_step, runner,
                                     jax.random.split(rollout_key, cfg.unroll_length))
         out, done = traj.out, traj.out.terminated | traj.out.truncated

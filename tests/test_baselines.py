@@ -1,4 +1,5 @@
-"""rpo_kan.py and rpo_sinekan.py: their layers against references; the three RPO cores agree."""
+"""rpo_kan.py, rpo_sinekan.py and rpo_mlp.py: their layers against references; every RPO core
+is rpo_trukan.py's."""
 
 import dataclasses
 import inspect
@@ -14,6 +15,7 @@ from scipy.interpolate import BSpline
 
 import common
 import rpo_kan
+import rpo_mlp
 import rpo_sinekan
 import rpo_trukan
 
@@ -107,7 +109,7 @@ CORE = ["network_sizes", "choose_hidden", "policy_mean_std", "value_fn", "gaussi
         "make_train", "validate", "main"]
 
 
-@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan])
+@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan, rpo_mlp])
 def test_rpo_core_source_is_identical_to_rpo_trukan(module):
     for name in CORE:
         assert inspect.getsource(getattr(module, name)) == inspect.getsource(
@@ -117,19 +119,20 @@ def test_rpo_core_source_is_identical_to_rpo_trukan(module):
 
 def _shared_flags(module):
     network_flags = {"order", "num_knots", "knot_low", "knot_high", "learnable_knots", "knots",
-                     "slow_lr_scale", "layer_norm", "grid", "grid_low", "grid_high"}
+                     "slow_lr_scale", "layer_norm", "grid", "grid_low", "grid_high",
+                     "activation"}
     return {f.name: f.default for f in dataclasses.fields(module.Config)
             if f.name not in network_flags}
 
 
-@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan])
+@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan, rpo_mlp])
 def test_every_rpo_flag_and_default_matches_rpo_trukan(module):
     assert _shared_flags(module) == _shared_flags(rpo_trukan)
     assert not hasattr(module.Config(), "learnable_knots")
 
 
-@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan])
-def test_end_to_end_writes_finite_metrics_and_a_checkpoint(module, tmp_path):
+@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan, rpo_mlp])
+def test_end_to_end_writes_finite_metrics_and_a_checkpoint(module, tmp_path, capsys):
     # The core is rpo_trukan's (checked above) and its humanoid run is in test_trukan.py; here
     # a small task checks each network trains end to end (the humanoid only adds compile time).
     cfg = module.Config(task="CartpoleBalance", num_envs=8, num_eval_envs=2, unroll_length=8,
@@ -137,10 +140,32 @@ def test_end_to_end_writes_finite_metrics_and_a_checkpoint(module, tmp_path):
                         total_steps=128, run_dir=str(tmp_path / "run"))
     runner, run_dir = common.train(module.make_train(cfg))
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    assert [r["env_steps"] for r in records] == [64, 128]
+    assert [r["env_steps"] for r in records] == [0, 64, 128]  # step 0: the untrained policy
+    first, last = records[0]["eval_return_mean"], records[-1]["eval_return_mean"]
+    assert f"eval return {first:.2f} at step 0 -> {last:.2f} at step 128" in capsys.readouterr().out
     for record in records:
         assert all(np.isfinite(v) for v in record.values() if isinstance(v, float))
         assert record["device"] == jax.devices()[0].device_kind
     chex.assert_tree_all_finite(runner.params)
     assert (run_dir / "checkpoint.npz").exists() and (run_dir / "learning_curve.png").exists()
     assert json.loads((run_dir / "config.json").read_text())["model"] == module.model_name(cfg)
+
+
+def test_mlp_is_cleanrls_orthogonal_tanh_net_at_the_value_budget():
+    cfg = rpo_mlp.Config(task="walk").resolved()
+    hidden = rpo_mlp.choose_hidden(67, 21, cfg)
+    policy, value = rpo_mlp.network_sizes(67, 21, hidden, cfg)
+    # One width for actor and critic, as every model: the value budget fits, the policy is
+    # ~10% under it (an MLP's counts grow as h^2 for both).
+    assert hidden == 163 and abs(value / 38_000 - 1) < 0.01 and 44_000 < policy < 50_000
+    actor = rpo_mlp.init_network(jax.random.PRNGKey(0), 67, 42, hidden, cfg)
+    critic = rpo_mlp.init_network(jax.random.PRNGKey(1), 67, 1, hidden, cfg)
+    for weight, gain in ((actor["layer0"]["weight"], 2 ** 0.5), (actor["layer1"]["weight"], 2 ** 0.5),
+                         (actor["layer2"]["weight"], 0.01), (critic["layer2"]["weight"], 1.0)):
+        short = min(weight.shape)
+        gram = weight @ weight.T if weight.shape[0] == short else weight.T @ weight
+        np.testing.assert_allclose(gram, gain ** 2 * np.eye(short), atol=1e-5 * max(gain ** 2, 1))
+    x = jax.random.normal(jax.random.PRNGKey(2), (5, 67))
+    h = np.tanh(np.tanh(np.asarray(x) @ actor["layer0"]["weight"]) @ actor["layer1"]["weight"])
+    np.testing.assert_allclose(rpo_mlp.apply_network(actor, x, cfg),
+                               h @ np.asarray(actor["layer2"]["weight"]), rtol=1e-4, atol=1e-6)

@@ -1,5 +1,6 @@
 """common.py: env wrapper, evaluator, run directory, checkpoints, plot, bad input."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -37,9 +38,10 @@ def test_episode_hitting_the_time_limit_is_truncated_and_restarts_from_a_fresh_r
         rewards.append(out.reward)
     np.testing.assert_array_equal(state.t, 999)
 
-    # The wrapper's reset key for this step, to rebuild the reset it must restart from.
-    _, reset_key = jax.random.split(state.key)
-    expected = jax.jit(jax.vmap(env.env.reset))(jax.random.split(reset_key, 4))
+    # The pool's fresh starts were env.reset with keys split from the key the reset left.
+    _, pool_key = jax.random.split(jax.random.split(jax.random.PRNGKey(1), 3)[0])
+    expected = jax.jit(jax.vmap(env.env.reset))(jax.random.split(pool_key, env.pool_size))
+    expected = jax.tree_util.tree_map(lambda x: x[:4], expected)  # the first four finishers
     state, out = step(state, action)
     assert out.truncated.all() and not out.terminated.any()
     np.testing.assert_array_equal(out.episode_length, 1000)
@@ -48,6 +50,40 @@ def test_episode_hitting_the_time_limit_is_truncated_and_restarts_from_a_fresh_r
     np.testing.assert_array_equal(state.episode_return, 0.0)
     chex.assert_trees_all_close(out.obs, expected.obs)
     assert not np.allclose(out.final_obs, out.obs), "final_obs must be the pre-reset observation"
+
+
+def _starts(env, state, steps, refill_every):
+    """Step zero actions, refilling every refill_every steps; the obs each env restarts from."""
+    step, refill, starts = jax.jit(env.step), jax.jit(env.refill), []
+    for i in range(steps):
+        state = refill(state) if i % refill_every == 0 else state
+        state, out = step(state, jnp.zeros((env.num_envs, env.action_size)))
+        done = np.asarray(out.truncated | out.terminated)
+        starts += [(int(n), np.asarray(out.obs[n])) for n in np.flatnonzero(done)]
+    return starts
+
+
+def test_every_restart_is_a_fresh_random_reset_used_once():
+    env = common.make_env("CartpoleSwingup", num_envs=4, episode_length=3, refill_every=4)
+    assert env.pool_size == 2 * 4 * 4 // 3 + 1 + 8  # twice the expected finishes per refill, + 8
+    state, _ = jax.jit(lambda key: env.reset(key, stagger=True))(jax.random.PRNGKey(3))
+    starts = _starts(env, state, 24, refill_every=4)
+    assert len(starts) == 4 * 24 // 3
+    obs = np.stack([o for _, o in starts])
+    assert len(np.unique(obs.round(6), axis=0)) == len(starts), "no start is used twice"
+    env0 = [o for n, o in starts if n == 0]
+    assert not np.allclose(env0[0], env0[1]), "CartpoleSwingup's reset is random"
+
+
+def test_more_finishers_than_the_pool_holds_reuse_its_starts_in_order():
+    env = common.make_env("CartpoleSwingup", num_envs=4, episode_length=2)
+    small = dataclasses.replace(env, pool_size=3)
+    state, _ = jax.jit(small.reset)(jax.random.PRNGKey(4))  # lockstep: all four end together
+    starts = _starts(small, state, 2, refill_every=2)
+    pool_obs = np.asarray(small.refill(state).pool.obs)  # the same refill as the first step's
+    assert [n for n, _ in starts] == [0, 1, 2, 3]
+    for (n, o), slot in zip(starts, [0, 1, 2, 0]):  # the fourth finisher takes entry 0 again
+        np.testing.assert_allclose(o, pool_obs[slot], rtol=1e-6)
 
 
 def test_nan_physics_is_a_termination_with_zero_reward(cartpole):
@@ -170,10 +206,13 @@ def test_run_dir_is_created_once_and_metrics_round_trip(tmp_path):
 def test_progress_line_reports_percent_steps_sps_eta_and_return():
     progress = common.Progress(total_steps=1000)
     progress.start_time -= 10.0  # pretend 10 s have passed
-    line = progress.line(250, 12.5, 1.5)
+    line = progress.line(250, [{"eval_return_mean": 12.5, "eval_return_std": 1.5}])
     assert line.startswith("[ 25.0%]") and "250" in line and "ETA 0m30s" in line
-    assert "25 SPS" in line and "12.50 ± 1.50" in line
-    assert "ETA ? |" in common.Progress(total_steps=1000).line(0, 0.0, 0.0)  # no rate yet
+    assert "25 SPS" in line and "12.50 ± 1.50 over episodes" in line  # one seed: its episodes
+    seeds = [{"eval_return_mean": 10.0, "eval_return_std": 0.0},
+             {"eval_return_mean": 14.0, "eval_return_std": 0.0}]
+    assert "12.00 ± 2.00 over 2 seeds" in progress.line(250, seeds)
+    assert "ETA ? |" in common.Progress(total_steps=1000).line(0, seeds)  # no rate yet
 
 
 def _fake_run(path, model, seed, offset):
@@ -198,6 +237,19 @@ def test_plot_command_writes_a_png_from_two_fake_runs(tmp_path):
     steps, mean, low, high = common.aggregate(curves[("walk", "TruKAN-Fixed")])
     np.testing.assert_allclose(mean, 2.5 + 10.0 * np.arange(1, 6))
     np.testing.assert_allclose(high - low, 5.0)
+
+
+def test_a_one_seed_curve_is_shaded_over_its_evaluation_episodes(tmp_path):
+    _fake_run(tmp_path / "a", "TruKAN-Fixed", 0, 0.0)
+    metrics = tmp_path / "a" / "metrics.jsonl"
+    records = [{**r, "eval_return_min": r["eval_return_mean"] - 3, "eval_return_max":
+                r["eval_return_mean"] + 4} for r in common.read_metrics(tmp_path / "a")]
+    common.write_metrics(tmp_path / "a", records)
+    low, high = common.episode_range(common.read_metrics(tmp_path / "a"), 5)
+    np.testing.assert_allclose(low, 10.0 * np.arange(1, 6) - 3)
+    np.testing.assert_allclose(high, 10.0 * np.arange(1, 6) + 4)
+    common.plot_runs([str(tmp_path / "a")], tmp_path / "one.png")
+    assert (tmp_path / "one.png").stat().st_size > 10_000 and metrics.exists()
 
 
 def test_plot_command_fails_cleanly_on_a_missing_run(tmp_path):
@@ -228,10 +280,10 @@ def test_table_names_the_card_and_marks_the_paper_cells_without_a_run(tmp_path):
     metrics = tmp_path / "a" / "metrics.jsonl"
     metrics.write_text(metrics.read_text().replace('"seed": 0', '"seed": 0, "device": "H9"'))
     rows = common.results_table([str(tmp_path / "a")], paper_grid=True).splitlines()[2:]
-    assert len(rows) == 13  # 3 tasks x 4 models and Brax PPO on HumanoidWalk
+    assert len(rows) == 16  # 3 tasks x (4 models + the MLP control) and Brax PPO on HumanoidWalk
     assert rows[0] == "| HumanoidStand | KAN |" + " not run yet |" * 5
     assert "| HumanoidWalk | SineKAN | 50.0 | 50.0 | 1 | 5.0M | H9 |" in rows
-    assert sum("not run yet" in row for row in rows) == 12
+    assert sum("not run yet" in row for row in rows) == 15
 
 
 def test_table_without_runs_or_paper_grid_is_an_error():

@@ -55,13 +55,13 @@ def test_a_run_killed_with_sigkill_and_resumed_ends_with_the_same_parameters(fin
         time.sleep(0.02)
     assert proc.wait() == -signal.SIGKILL, "the run must be killed mid-way for this test"
     done_before = len(metrics.read_text().splitlines())
-    assert done_before < 8
+    assert done_before < 9  # the step-0 eval and 8 chunks
 
     assert R.main(["--resume", str(run_dir)]) == 0
     resumed = common_load(run_dir, full)
     chex.assert_trees_all_close(resumed.params, full.params, rtol=1e-5, atol=1e-6)
     records = [json.loads(line) for line in metrics.read_text().splitlines()]
-    assert [r["env_steps"] for r in records] == [4096 * (i + 1) for i in range(8)]
+    assert [r["env_steps"] for r in records] == [4096 * i for i in range(9)]
     full_records = [json.loads(line) for line in (full_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["eval_return_mean"] for r in records] == pytest.approx(
         [r["eval_return_mean"] for r in full_records], rel=1e-4)
@@ -170,7 +170,7 @@ def three_seeds(tmp_path_factory):
 def test_each_seed_of_a_multi_seed_run_equals_its_single_seed_run(three_seeds, tmp_path):
     records = _records(three_seeds)
     assert [(r["seed"], r["env_steps"]) for r in records] == [
-        (s, step) for step in (4096, 8192) for s in (0, 1, 2)]
+        (s, step) for step in (0, 4096, 8192) for s in (0, 1, 2)]
     assert R.main(TWO_CHUNKS + ["--seed", "1", "--run-dir", str(tmp_path / "one")]) == 0
     _same([r for r in records if r["seed"] == 1], _records(tmp_path / "one"))
     assert records[0]["eval_return_mean"] != records[1]["eval_return_mean"], "seeds must differ"

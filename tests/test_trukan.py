@@ -264,12 +264,13 @@ def test_end_to_end_on_humanoid_stand_writes_finite_metrics_and_a_checkpoint(tmp
     initial = common.init_runners(R.make_train(cfg))
     runner, run_dir = common.train(R.make_train(cfg))
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    assert [r["env_steps"] for r in records] == [64, 128]
+    assert [r["env_steps"] for r in records] == [0, 64, 128]  # step 0: the untrained policy
     for record in records:
         assert all(np.isfinite(v) for v in record.values() if isinstance(v, float))
-        assert {"eval_return_mean", "policy_loss", "value_loss", "entropy", "approx_kl",
-                "clip_fraction", "sps", "learning_rate"} <= set(record)
+        assert {"eval_return_mean", "sps", "learning_rate"} <= set(record)
         assert record["device"] == jax.devices()[0].device_kind  # the table's card column
+    for record in records[1:]:
+        assert {"policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction"} <= set(record)
     assert not np.allclose(runner.params["actor"]["layer0"]["coef"],
                            initial.params["actor"]["layer0"]["coef"])
     assert (run_dir / "checkpoint.npz").stat().st_size > 0
@@ -367,7 +368,7 @@ def test_a_truncated_step_bootstraps_from_the_final_obs_not_the_reset_obs(rollou
     actions = np.asarray(batch.action).reshape(T, N, -1)
     # Replay the rollout's env steps (deterministic given state and action).
     step = jax.jit(env.step)
-    state, outs = runner.env_state, []
+    state, outs = env.refill(runner.env_state), []  # as collect: fresh starts for the rollout
     for t in range(T):
         state, out = step(state, jnp.clip(actions[t], -1.0, 1.0))
         outs.append(jax.device_get(out))

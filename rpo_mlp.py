@@ -1,0 +1,519 @@
+"""MLP-RPO: Robust Policy Optimization with a plain MLP actor and critic, the control.
+
+One self-contained file (CleanRL style): config -> network -> RPO core -> make_train -> main.
+From common.py come only the env, the evaluator and the host-side run harness (CLI,
+eval/checkpoint/log loop, resume, sharding), which is the same for every model. rpo_trukan.py,
+rpo_kan.py, rpo_sinekan.py and rpo_mlp.py differ only in the network section and its flags.
+
+    python rpo_mlp.py --task walk
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+import common
+
+# =============================================================================================
+# Config
+# =============================================================================================
+
+# The paper's per-task settings (stand / walk / run); any other task uses walk's.
+TASK_DEFAULTS = {
+    "stand": {"zeta": 0.001, "ent_coef": 3e-3, "learning_rate": 2e-5},
+    "walk": {"zeta": 0.1, "ent_coef": 2e-3, "learning_rate": 1e-3},
+    "run": {"zeta": 0.2, "ent_coef": 2e-3, "learning_rate": 1e-3},
+}
+
+
+_flag = common.flag  # a field with its --help text
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    task: str = _flag("stand", "stand, walk, run (MuJoCo Playground humanoids) or any playground "
+                               "DM Control Suite name, e.g. CartpoleSwingup")
+    seed: int = _flag(0, "random seed (seeds seed .. seed + num_seeds - 1 with --num-seeds)")
+    num_seeds: int = _flag(1, "independent seeds trained together in one program (vmap)")
+    total_steps: int = _flag(32_000_000, "environment steps to train for")
+    num_envs: int = _flag(4096, "parallel training envs")
+    num_eval_envs: int = _flag(128, "eval envs (one deterministic episode each)")
+    eval_every: int = _flag(1_000_000, "env steps between evaluations, logs and checkpoints")
+    unroll_length: int = _flag(16, "env steps per env per collected batch")
+    num_minibatches: int = _flag(32, "minibatches per collected batch")
+    accumulate: int = _flag(8, "minibatches whose gradients are averaged into one AdamW step")
+    update_epochs: int = _flag(1, "passes over each collected batch (1: the paper's four AdamW "
+                                  "steps per batch, 32 minibatches / 8 accumulated)")
+    gamma: float = _flag(0.97, "discount")
+    gae_lambda: float = _flag(0.95, "GAE lambda")
+    normalize_rewards: bool = _flag(True, "divide rewards by the running std of the discounted "
+                                          "return (CleanRL's NormalizeReward), so the value "
+                                          "clip is in units of the return's spread")
+    clip_eps: float = _flag(0.2, "PPO ratio clip and value clip")
+    vf_coef: float = _flag(0.5, "value loss weight")
+    ent_coef: float | None = _flag(None, "entropy bonus (task default 3e-3/2e-3/2e-3)")
+    zeta: float | None = _flag(None, "RPO perturbation z ~ U(-zeta, zeta) (task default "
+                                     "0.001/0.1/0.2)")
+    perturb: str = _flag("rollout", "rollout: the paper's Algorithm 1, actions sampled from "
+                                    "N(mu+z, sigma) in the rollout, loss on the unperturbed "
+                                    "N(mu, sigma); update: original RPO/CleanRL, unperturbed "
+                                    "rollout, fresh z added to mu in every loss evaluation",
+                         choices=("rollout", "update"))
+    learning_rate: float | None = _flag(None, "AdamW learning rate (task default 2e-5/1e-3/1e-3)")
+    adam_b1: float = _flag(0.9, "AdamW beta1")
+    adam_b2: float = _flag(0.99, "AdamW beta2")
+    adam_eps: float = _flag(1e-8, "AdamW epsilon")
+    weight_decay: float = _flag(1e-4, "decoupled weight decay (on weight tensors, ndim >= 2)")
+    max_grad_norm: float = _flag(0.5, "global gradient-norm clip (0 disables)")
+    min_std: float = _flag(1e-3, "policy std = min_std + (max_std - min_std) sigmoid(raw)")
+    max_std: float = _flag(1.0, "upper bound of the policy std (actions live in [-1, 1])")
+    episode_length: int = _flag(common.EPISODE_LENGTH, "time limit (truncation, bootstrapped)")
+    impl: str = _flag("jax", "MJX implementation: jax (pure MJX, the paper's) or warp "
+                             "(needs warp-lang and a GPU)", choices=("jax", "warp"))
+    run_dir: str | None = _flag(None, "output directory (default runs/<model>-<task>-s<seed>-<time>)")
+    policy_params: int = _flag(50_000, "target policy parameter count for the automatic width")
+    value_params: int = _flag(38_000, "target value parameter count for the automatic width")
+    hidden: int | None = _flag(None, "hidden width (default: chosen to fit the two targets)")
+    # --- network flags (MLP) ------------------------------------------------------------------
+    activation: str = _flag("tanh", "hidden activation: tanh (CleanRL's RPO) or silu (Brax's "
+                                    "swish)", choices=("tanh", "silu"))
+
+    def resolved(self) -> "Config":
+        """Fill the per-task defaults that were left unset."""
+        defaults = TASK_DEFAULTS.get(self.task, TASK_DEFAULTS["walk"])
+        filled = {k: v for k, v in defaults.items() if getattr(self, k) is None}
+        return dataclasses.replace(self, **filled)
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.unroll_length
+
+    @property
+    def iterations_per_chunk(self) -> int:
+        return max(1, round(self.eval_every / self.batch_size))
+
+
+def validate(cfg: Config) -> None:
+    """Raise ValueError with one clear sentence for a configuration that cannot run."""
+    common.resolve_task(cfg.task)
+    for name in ("num_seeds", "total_steps", "num_envs", "num_eval_envs", "eval_every",
+                 "unroll_length", "num_minibatches", "accumulate", "update_epochs",
+                 "episode_length"):
+        if getattr(cfg, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
+    if cfg.batch_size % cfg.num_minibatches:
+        raise ValueError(f"num_envs x unroll_length = {cfg.batch_size} is not divisible into "
+                         f"{cfg.num_minibatches} minibatches")
+    if cfg.num_minibatches % cfg.accumulate:
+        raise ValueError(f"--num-minibatches {cfg.num_minibatches} is not a multiple of "
+                         f"--accumulate {cfg.accumulate}")
+    if not 0 < cfg.min_std < cfg.max_std:
+        raise ValueError(f"need 0 < --min-std < --max-std, got {cfg.min_std}, {cfg.max_std}")
+    if cfg.hidden is not None and cfg.hidden <= 0:
+        raise ValueError(f"--hidden must be positive, got {cfg.hidden}")
+    validate_network(cfg)
+
+
+# =============================================================================================
+# Network: MLP (CleanRL's RPO agent: tanh, orthogonal init)
+# =============================================================================================
+
+
+def model_name(cfg: Config) -> str:
+    return "MLP"
+
+
+KNOT_LEAVES: tuple[str, ...] = ()  # no knots: every leaf counts for the width
+
+
+def param_lr_scale(name: str, cfg: Config) -> float:
+    """Learning-rate multiplier for the parameter leaf `name`: one rate for all here."""
+    return 1.0
+
+
+def validate_network(cfg: Config) -> None:
+    """Nothing to check: --activation is a choice, the width is checked with the core flags."""
+
+
+def orthogonal(key: jax.Array, fan_in: int, fan_out: int, gain: float) -> jax.Array:
+    """A (fan_in, fan_out) matrix with orthonormal rows or columns, times gain (the QR of a
+    Gaussian matrix with its signs fixed, as torch.nn.init.orthogonal_)."""
+    a = jax.random.normal(key, (max(fan_in, fan_out), min(fan_in, fan_out)))
+    q, r = jnp.linalg.qr(a)
+    q = q * jnp.sign(jnp.diagonal(r))
+    return gain * (q if fan_in >= fan_out else q.T)
+
+
+def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
+    """CleanRL's layer_init: orthogonal weights with gain sqrt(2) in the hidden layers, 0.01 on
+    the actor's output (a near-zero mean and raw std to start) and 1 on the critic's; zero
+    biases. The actor is the network with more than one output."""
+    sizes = [in_size, hidden, hidden, out_size]
+    gains = [2 ** 0.5, 2 ** 0.5, 1.0 if out_size == 1 else 0.01]
+    keys = jax.random.split(key, 3)
+    return {f"layer{i}": {"weight": orthogonal(keys[i], sizes[i], sizes[i + 1], gains[i]),
+                          "bias": jnp.zeros(sizes[i + 1])} for i in range(3)}
+
+
+def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
+    """x (..., in) -> (..., out): two hidden layers with the activation, a linear output."""
+    activation = jnp.tanh if cfg.activation == "tanh" else jax.nn.silu
+    for i in range(3):
+        layer = params[f"layer{i}"]
+        x = x @ layer["weight"] + layer["bias"]
+        x = activation(x) if i < 2 else x
+    return x
+
+
+# =============================================================================================
+# RPO core (identical in every rpo_*.py file)
+# =============================================================================================
+
+
+def network_sizes(obs_size: int, action_size: int, hidden: int, cfg: Config,
+                  knots: bool = True) -> tuple[int, int]:
+    """(policy, value) parameter counts at this hidden width, from the real init's shapes;
+    knots=False leaves out the KNOT_LEAVES."""
+    key = jax.random.PRNGKey(0)
+    actor = jax.eval_shape(lambda: init_network(key, obs_size, 2 * action_size, hidden, cfg))
+    critic = jax.eval_shape(lambda: init_network(key, obs_size, 1, hidden, cfg))
+    leave_out = () if knots else KNOT_LEAVES
+    return common.count_params(actor, leave_out), common.count_params(critic, leave_out)
+
+
+def choose_hidden(obs_size: int, action_size: int, cfg: Config) -> int:
+    """The width that fits the policy and value budgets. Knots are not counted: the paper keeps
+    every parameter but the knot configuration identical, so learnable knots come on top."""
+    return common.width_for_budget(
+        lambda h: network_sizes(obs_size, action_size, h, cfg, knots=False),
+        (cfg.policy_params, cfg.value_params))
+
+
+def policy_mean_std(actor: dict, obs: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
+    # A bounded std: actions are clipped to [-1, 1], so a wider Gaussian costs the policy
+    # nothing while the entropy bonus pays for it, and an unbounded std grows without end
+    # (measured: mean log-std ~12 after 27M HumanoidWalk steps with softplus). Bounding it
+    # also keeps exp of a polynomial KAN output out of the picture.
+    mean, raw_std = jnp.split(apply_network(actor, obs, cfg), 2, axis=-1)
+    return mean, cfg.min_std + (cfg.max_std - cfg.min_std) * jax.nn.sigmoid(raw_std)
+
+
+def value_fn(critic: dict, obs: jax.Array, cfg: Config) -> jax.Array:
+    return apply_network(critic, obs, cfg)[..., 0]
+
+
+def gaussian_log_prob(x: jax.Array, mean: jax.Array, std: jax.Array) -> jax.Array:
+    z = (x - mean) / std
+    return (-0.5 * z ** 2 - jnp.log(std) - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
+
+
+def gaussian_entropy(std: jax.Array) -> jax.Array:
+    return (0.5 + 0.5 * jnp.log(2 * jnp.pi) + jnp.log(std)).sum(-1)
+
+
+def rpo_noise(key: jax.Array, shape: tuple, zeta: float) -> jax.Array:
+    """The RPO perturbation z ~ U(-zeta, zeta), elementwise."""
+    return jax.random.uniform(key, shape, minval=-zeta, maxval=zeta)
+
+
+def gae_advantages(rewards, values, next_values, terminated, done, gamma, lam):
+    """Generalised advantage estimates over a (T, N) rollout; returns (advantages, returns).
+
+    next_values[t] is V of the observation that step t reached (before any auto-reset):
+    it is bootstrapped at a time-limit truncation and cut at a termination, and the
+    recursion stops at every episode end (done = terminated or truncated).
+    """
+    not_terminated = 1.0 - terminated.astype(values.dtype)
+    not_done = 1.0 - done.astype(values.dtype)
+    deltas = rewards + gamma * not_terminated * next_values - values
+
+    def backward(next_advantage, step):
+        delta, keep = step
+        advantage = delta + gamma * lam * keep * next_advantage
+        return advantage, advantage
+
+    _, advantages = jax.lax.scan(backward, jnp.zeros_like(values[0]), (deltas, not_done),
+                                 reverse=True)
+    return advantages, advantages + values
+
+
+def clipped_policy_loss(logp, logp_old, advantages, clip_eps):
+    """PPO clipped surrogate; returns (loss, approx_kl, clip_fraction)."""
+    # A policy std near its floor can move logp by hundreds in one step; exp would then
+    # overflow to inf and NaN every parameter through the global-norm clip.
+    log_ratio = jnp.clip(logp - logp_old, -20.0, 20.0)
+    ratio = jnp.exp(log_ratio)
+    surrogate = jnp.minimum(ratio * advantages,
+                            jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps) * advantages)
+    approx_kl = ((ratio - 1) - log_ratio).mean()
+    clip_fraction = (jnp.abs(ratio - 1) > clip_eps).mean()
+    return -surrogate.mean(), approx_kl, clip_fraction
+
+
+def clipped_value_loss(values, values_old, returns, clip_eps):
+    """0.5 E[max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2)]."""
+    clipped = values_old + jnp.clip(values - values_old, -clip_eps, clip_eps)
+    return 0.5 * jnp.maximum((values - returns) ** 2, (clipped - returns) ** 2).mean()
+
+
+class Batch(NamedTuple):
+    obs: jax.Array  # (..., obs) normalised with the rollout's statistics
+    action: jax.Array  # (..., act) raw sample, before clipping to the action range
+    logp_old: jax.Array  # log-prob of action under the rollout's unperturbed N(mu, sigma)
+    value_old: jax.Array
+    advantage: jax.Array
+    ret: jax.Array
+
+
+def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config):
+    """Clipped surrogate + clipped value loss - entropy bonus on one minibatch."""
+    mean, std = policy_mean_std(params["actor"], batch.obs, cfg)
+    if cfg.perturb == "update":
+        mean = mean + rpo_noise(key, mean.shape, cfg.zeta)
+    logp = gaussian_log_prob(batch.action, mean, std)
+    advantage = (batch.advantage - batch.advantage.mean()) / (batch.advantage.std() + 1e-8)
+    pg_loss, approx_kl, clip_fraction = clipped_policy_loss(logp, batch.logp_old, advantage,
+                                                            cfg.clip_eps)
+    value = value_fn(params["critic"], batch.obs, cfg)
+    v_loss = clipped_value_loss(value, batch.value_old, batch.ret, cfg.clip_eps)
+    entropy = gaussian_entropy(std).mean()
+    loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
+    metrics = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy,
+               "approx_kl": approx_kl, "clip_fraction": clip_fraction}
+    return loss, metrics
+
+
+class AdamState(NamedTuple):
+    count: jax.Array
+    mu: Any
+    nu: Any
+
+
+def adamw_init(params: Any) -> AdamState:
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
+    return AdamState(jnp.zeros((), jnp.int32), zeros, zeros)
+
+
+def adamw_update(grads, state: AdamState, params, learning_rates, decay_mask, cfg: Config):
+    """One AdamW step with a per-leaf learning rate and decay mask (trees like params).
+
+    Adam is elementwise, so leaves with their own learning rate behave exactly as a
+    separate AdamW optimiser for that parameter group.
+    """
+    count = state.count + 1
+    mu = jax.tree_util.tree_map(lambda m, g: cfg.adam_b1 * m + (1 - cfg.adam_b1) * g,
+                                state.mu, grads)
+    nu = jax.tree_util.tree_map(lambda v, g: cfg.adam_b2 * v + (1 - cfg.adam_b2) * g * g,
+                                state.nu, grads)
+    mu_correction = 1 - cfg.adam_b1 ** count
+    nu_correction = 1 - cfg.adam_b2 ** count
+
+    def step(p, m, v, lr, decay):
+        update = (m / mu_correction) / (jnp.sqrt(v / nu_correction) + cfg.adam_eps)
+        return p - lr * (update + decay * cfg.weight_decay * p)
+
+    params = jax.tree_util.tree_map(step, params, mu, nu, learning_rates, decay_mask)
+    return params, AdamState(count, mu, nu)
+
+
+def param_groups(params: dict, cfg: Config) -> tuple[Any, Any]:
+    """Per-leaf learning rates (scaled by param_lr_scale) and weight-decay mask: weight
+    tensors (ndim >= 2) decay; biases, LayerNorm and knots (positions, not weights) do not."""
+    def learning_rate(path, _):
+        return cfg.learning_rate * param_lr_scale(path[-1].key, cfg)
+
+    def decays(path, p):
+        return float(p.ndim >= 2 and path[-1].key not in KNOT_LEAVES)
+
+    learning_rates = jax.tree_util.tree_map_with_path(learning_rate, params)
+    decay_mask = jax.tree_util.tree_map_with_path(decays, params)
+    return learning_rates, decay_mask
+
+
+def clip_by_global_norm(grads: Any, max_norm: float) -> tuple[Any, jax.Array]:
+    norm = jnp.sqrt(sum(jnp.sum(g ** 2) for g in jax.tree_util.tree_leaves(grads)))
+    if max_norm <= 0:
+        return grads, norm
+    scale = jnp.minimum(1.0, max_norm / (norm + 1e-6))
+    return jax.tree_util.tree_map(lambda g: g * scale, grads), norm
+
+
+# =============================================================================================
+# Training loop
+# =============================================================================================
+
+
+class RunnerState(NamedTuple):
+    params: dict  # {"actor": ..., "critic": ...}
+    opt_state: AdamState
+    obs_stats: common.ObsStats
+    reward_stats: common.ObsStats  # of the discounted return, for scale_rewards
+    discounted_return: jax.Array  # (N,)
+    env_state: common.EnvState
+    obs: jax.Array  # (N, obs) raw observation to act on next
+    key: jax.Array
+
+
+class Transition(NamedTuple):
+    obs: jax.Array  # raw
+    action: jax.Array  # raw sample
+    logp: jax.Array
+    value: jax.Array
+    out: common.StepResult  # reward, terminated/truncated, the pre-reset final_obs, episode stats
+
+
+class Trainer(NamedTuple):
+    """One seed's pure functions; common.train vmaps them over the seeds."""
+    cfg: Config  # resolved: the per-task defaults filled in
+    env: common.VecEnv
+    hidden: int
+    model: str
+    sizes: dict  # policy_params, value_params (knots included) and knot_params
+    init: Callable[[jax.Array], RunnerState]
+    collect: Callable[[RunnerState], tuple[RunnerState, Batch, dict]]
+    learn: Callable[[dict, AdamState, Batch, jax.Array], tuple[dict, AdamState, dict]]
+    train_chunk: Callable[[RunnerState], tuple[RunnerState, dict]]
+    evaluate: Callable[[RunnerState, jax.Array], dict]
+
+
+def make_train(cfg: Config) -> Trainer:
+    """Wire the core into scans: train_chunk runs iterations_per_chunk x (rollout, GAE, update)."""
+    validate(cfg)
+    cfg = cfg.resolved()
+    env = common.make_env(cfg.task, cfg.num_envs, cfg.impl, cfg.episode_length, cfg.unroll_length)
+    eval_env = common.make_env(cfg.task, cfg.num_eval_envs, cfg.impl, cfg.episode_length)
+    hidden = cfg.hidden or choose_hidden(env.obs_size, env.action_size, cfg)
+    policy, value = network_sizes(env.obs_size, env.action_size, hidden, cfg)
+    weights = sum(network_sizes(env.obs_size, env.action_size, hidden, cfg, knots=False))
+    sizes = {"policy_params": policy, "value_params": value, "knot_params": policy + value - weights}
+    updates_per_epoch = cfg.num_minibatches // cfg.accumulate
+    minibatch_size = cfg.batch_size // cfg.num_minibatches
+
+    def init(key: jax.Array) -> RunnerState:
+        key, actor_key, critic_key, env_key = jax.random.split(key, 4)
+        params = {
+            "actor": init_network(actor_key, env.obs_size, 2 * env.action_size, hidden, cfg),
+            "critic": init_network(critic_key, env.obs_size, 1, hidden, cfg),
+        }
+        env_state, obs = env.reset(env_key, stagger=True)
+        return RunnerState(params, adamw_init(params), common.init_obs_stats(env.obs_size),
+                           common.init_obs_stats(1), jnp.zeros(cfg.num_envs), env_state, obs, key)
+
+    def env_step(runner: RunnerState, key: jax.Array):
+        obs = common.normalize_obs(runner.obs_stats, runner.obs)
+        mean, std = policy_mean_std(runner.params["actor"], obs, cfg)
+        noise_key, sample_key = jax.random.split(key)
+        shift = rpo_noise(noise_key, mean.shape, cfg.zeta) if cfg.perturb == "rollout" else 0.0
+        action = mean + shift + std * jax.random.normal(sample_key, mean.shape)
+        env_state, out = env.step(runner.env_state, jnp.clip(action, -1.0, 1.0))
+        transition = Transition(runner.obs, action, gaussian_log_prob(action, mean, std),
+                                value_fn(runner.params["critic"], obs, cfg), out)
+        return runner._replace(env_state=env_state, obs=out.obs), transition
+
+    def minibatch_update(carry, minibatches):
+        params, opt_state = carry
+        batches, keys = minibatches  # (accumulate, minibatch, ...), (accumulate, 2)
+
+        def accumulated_loss(params):
+            # The accumulated minibatches side by side (vmap) and one backward pass: the same
+            # gradient as summing them one after another, in one wide GPU pass instead of a loop.
+            losses, metrics = jax.vmap(lambda b, k: rpo_loss(params, b, k, cfg))(batches, keys)
+            return losses.mean(), metrics
+
+        grads, metrics = jax.grad(accumulated_loss, has_aux=True)(params)
+        grads, grad_norm = clip_by_global_norm(grads, cfg.max_grad_norm)
+        learning_rates, decay_mask = param_groups(params, cfg)
+        params, opt_state = adamw_update(grads, opt_state, params, learning_rates, decay_mask, cfg)
+        metrics = jax.tree_util.tree_map(jnp.mean, metrics)
+        return (params, opt_state), {**metrics, "grad_norm": grad_norm}
+
+    def update_epoch(carry, key):
+        batch, params, opt_state = carry
+        perm_key, loss_key = jax.random.split(key)
+        perm = jax.random.permutation(perm_key, cfg.batch_size)
+        shape = (updates_per_epoch, cfg.accumulate, minibatch_size)
+        shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape(shape + x.shape[1:]), batch)
+        keys = jax.random.split(loss_key, updates_per_epoch * cfg.accumulate).reshape(shape[:2] + (-1,))
+        (params, opt_state), metrics = jax.lax.scan(minibatch_update, (params, opt_state),
+                                                    (shuffled, keys))
+        return (batch, params, opt_state), metrics
+
+    def collect(runner: RunnerState) -> tuple[RunnerState, Batch, dict]:
+        """Roll out unroll_length steps of every env; GAE turns them into one flat batch."""
+        key, rollout_key = jax.random.split(runner.key)
+        runner = runner._replace(env_state=env.refill(runner.env_state))
+        runner, traj = jax.lax.scan(env_step, runner,
+                                    jax.random.split(rollout_key, cfg.unroll_length))
+        out, done = traj.out, traj.out.terminated | traj.out.truncated
+        stats = runner.obs_stats  # the rollout's statistics, so logp_old stays exact
+        obs = common.normalize_obs(stats, traj.obs)
+        final_obs = common.normalize_obs(stats, out.final_obs)
+        next_values = value_fn(runner.params["critic"], final_obs, cfg)
+        rewards = out.reward
+        if cfg.normalize_rewards:
+            reward_stats, discounted, rewards = common.scale_rewards(
+                runner.reward_stats, runner.discounted_return, rewards, done, cfg.gamma)
+            runner = runner._replace(reward_stats=reward_stats, discounted_return=discounted)
+        advantages, returns = gae_advantages(rewards, traj.value, next_values,
+                                             out.terminated, done, cfg.gamma, cfg.gae_lambda)
+        batch = Batch(obs, traj.action, traj.logp, traj.value, advantages, returns)
+        batch = jax.tree_util.tree_map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
+        finished = out.episode_length > 0
+        metrics = {
+            "explained_variance": 1 - jnp.var(returns - traj.value) / (jnp.var(returns) + 1e-8),
+            "episodes": finished.sum(),
+            "episode_return_sum": jnp.where(finished, out.episode_return, 0.0).sum()}
+        runner = runner._replace(key=key, obs_stats=common.update_obs_stats(stats, traj.obs))
+        return runner, batch, metrics
+
+    def learn(params: dict, opt_state: AdamState, batch: Batch, key: jax.Array):
+        """update_epochs passes of minibatch AdamW steps over one collected batch."""
+        (_, params, opt_state), metrics = jax.lax.scan(
+            update_epoch, (batch, params, opt_state), jax.random.split(key, cfg.update_epochs))
+        return params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics)
+
+    def train_iteration(runner: RunnerState, _):
+        key, learn_key = jax.random.split(runner.key)
+        runner, batch, rollout_metrics = collect(runner._replace(key=key))
+        params, opt_state, metrics = learn(runner.params, runner.opt_state, batch, learn_key)
+        return runner._replace(params=params, opt_state=opt_state), {**metrics, **rollout_metrics}
+
+    def train_chunk(runner: RunnerState):
+        runner, metrics = jax.lax.scan(train_iteration, runner, None, cfg.iterations_per_chunk)
+        episodes = metrics.pop("episodes").sum()
+        episode_return_sum = metrics.pop("episode_return_sum").sum()
+        metrics = jax.tree_util.tree_map(jnp.mean, metrics)
+        metrics["train_episodes"] = episodes
+        metrics["train_episode_return"] = episode_return_sum / jnp.maximum(episodes, 1)
+        return runner, metrics
+
+    def deterministic_policy(policy, obs, _key):
+        actor, stats = policy
+        mean, _ = policy_mean_std(actor, common.normalize_obs(stats, obs), cfg)
+        return jnp.clip(mean, -1.0, 1.0)
+
+    evaluate_policy = common.make_evaluator(eval_env, deterministic_policy)
+
+    def evaluate(runner: RunnerState, key: jax.Array) -> dict:
+        return evaluate_policy((runner.params["actor"], runner.obs_stats), key)
+
+    return Trainer(cfg, env, hidden, model_name(cfg), sizes, init, collect, learn, train_chunk,
+                   evaluate)
+
+
+# =============================================================================================
+# Command line: common.run_main (flags, start or resume, the eval/checkpoint/log loop)
+# =============================================================================================
+
+
+def main(argv: list[str] | None = None) -> int:
+    return common.run_main(Config, make_train, __doc__.split("\n\n")[0], argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
