@@ -72,6 +72,18 @@ def env_only(task: str, num_envs: int, unroll: int, repeats: int, stagger: bool)
     return {"sps": num_envs * unroll / seconds, "compile_s": compile_seconds}
 
 
+def reset_cost(task: str, num_envs: int, repeats: int) -> dict:
+    """One batched env.reset against one batched env.step (zero actions), median ms: how many
+    steps a reset costs. Some DM Control resets step the physics until it settles."""
+    env = common.make_env(task, num_envs)
+    keys = jax.random.split(jax.random.PRNGKey(0), num_envs)
+    reset, step = jax.vmap(env.env.reset), jax.vmap(env.env.step)
+    state = jax.jit(reset)(keys)
+    _, reset_s = timed(reset, keys, repeats=repeats)
+    _, step_s = timed(step, state, jnp.zeros((num_envs, env.action_size)), repeats=repeats)
+    return {"reset_ms": 1e3 * reset_s, "step_ms": 1e3 * step_s, "reset_in_steps": reset_s / step_s}
+
+
 def mlp_width(params: int, obs: int, out: int) -> int:
     return min(range(4, 2048), key=lambda h: abs(obs * h + h * h + h * out + 2 * h + out - params))
 
@@ -189,8 +201,9 @@ def print_table(report: dict) -> None:
         rows.append(("env only (lockstep)", report["env_only_lockstep"], None))
     if brax_sps:
         rows.append(("Brax PPO", report["brax_ppo"], None))
-    rows += [(name, row, report["network"].get(name)) for name, row in report.get("trainers", {}).items()]
-    rows += [(name + " (net only)", None, net) for name, net in report["network"].items()
+    network = report.get("network", {})
+    rows += [(name, row, network.get(name)) for name, row in report.get("trainers", {}).items()]
+    rows += [(name + " (net only)", None, net) for name, net in network.items()
              if name not in report.get("trainers", {})]
     print(f"{report['device']}, {common.resolve_task(report['task'])}, {report['num_envs']} envs")
     print(f"{'what':<30}{'steps/s':>11}{'x env':>7}{'x Brax':>8}{'compile s':>10}{'net ms':>8}"
@@ -208,6 +221,10 @@ def print_table(report: dict) -> None:
             cells += [f"{net['ms']:>8.2f}", f"{spread:>16}", f"{net['x_mlp']:>7.2f}",
                       f"{net['params']:>8,}"]
         print("".join(cells))
+    if "reset_cost" in report:
+        cost = report["reset_cost"]
+        print(f"one batched reset {cost['reset_ms']:.2f} ms = {cost['reset_in_steps']:.1f} "
+              f"batched steps ({cost['step_ms']:.2f} ms)")
     if "phases" in report:
         ph = report["phases"]
         learn_share = ph["learn_ms"] / (ph["collect_ms"] + ph["learn_ms"])
@@ -238,6 +255,8 @@ def main(argv=None) -> int:
     parser.add_argument("--trainers", action="store_true", help="also time the four trainers")
     parser.add_argument("--brax", action="store_true", help="also time Playground's Brax PPO")
     parser.add_argument("--tiny", action="store_true", help="CPU smoke size (8 envs, batch 256)")
+    parser.add_argument("--env-only", action="store_true",
+                        help="only the env sections: reset cost, staggered and lockstep env-only")
     parser.add_argument("--out", default="bench.json")
     parser.add_argument("--resume", action="store_true",
                         help="keep the sections already in --out (same device, task and size)")
@@ -249,8 +268,10 @@ def main(argv=None) -> int:
     report = previous_report(args.out, report) if args.resume else report
     sections = {  # the table's core first, so a run cut short keeps the most
         "env_only": lambda: env_only(args.task, args.num_envs, args.unroll, args.repeats, True),
-        "network": lambda: network_cost(args.net_batch, args.repeats),
+        "reset_cost": lambda: reset_cost(args.task, args.num_envs, args.repeats),
     }
+    if not args.env_only:
+        sections["network"] = lambda: network_cost(args.net_batch, args.repeats)
     trainers = {f"trainers/{name}": functools.partial(
         trainer_throughput, name, args.task, args.num_envs, args.unroll) for name in MODELS}
     if args.trainers:  # TruKAN-Fixed against Brax PPO first

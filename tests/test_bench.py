@@ -10,6 +10,7 @@ def test_bench_tiny_writes_every_section(tmp_path, capsys):
     assert bench.main(["--tiny", "--task", "CartpoleSwingup", "--out", str(out)]) == 0
     report = json.loads(out.read_text())
     assert report["env_only"]["sps"] > 0 and report["env_only_lockstep"]["sps"] > 0
+    assert report["reset_cost"]["reset_in_steps"] > 0
     assert set(report["network"]) == {"TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN",
                                       "TruKAN per-output", "MLP h=180 ->42", "MLP h=163 ->1"}
     policies = [row for name, row in report["network"].items() if name != "MLP h=163 ->1"]
