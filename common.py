@@ -900,7 +900,8 @@ def plot_runs(run_dirs: list[str], out: str | os.PathLike) -> None:
             ax.fill_between(steps / 1e6, low, high, color=line.get_color(), alpha=0.2)
         title = HUMANOID_TASKS.get(task, task)
         if len(models) == 1:
-            title = f"{models[0]}-RPO on {title}, {len(curves[(task, models[0])])} seed(s)"
+            seeds = len(curves[(task, models[0])])
+            title = f"{models[0]}-RPO on {title}, {seeds} seed{'s' * (seeds > 1)}"
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("environment steps (millions)")
         ax.set_ylabel("eval episode return (deterministic policy)")
