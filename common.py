@@ -861,11 +861,6 @@ def seed_curves(runs: dict[tuple[str, str], list[list[dict]]]
     return curves
 
 
-def load_curves(run_dirs: list[str]) -> dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]]:
-    """{(task, model): [(env_steps, eval_return_mean) per run and seed]} from run directories."""
-    return seed_curves(load_runs(run_dirs))
-
-
 def aggregate(curves: list[tuple[np.ndarray, np.ndarray]]):
     """Mean, min and max over seeds at the env steps that every seed reached."""
     length = min(len(steps) for steps, _ in curves)

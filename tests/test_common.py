@@ -233,7 +233,7 @@ def test_plot_command_writes_a_png_from_two_fake_runs(tmp_path):
                             capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
-    curves = common.load_curves([str(tmp_path / n) for n in "abc"])
+    curves = common.seed_curves(common.load_runs([str(tmp_path / n) for n in "abc"]))
     steps, mean, low, high = common.aggregate(curves[("walk", "TruKAN-Fixed")])
     np.testing.assert_allclose(mean, 2.5 + 10.0 * np.arange(1, 6))
     np.testing.assert_allclose(high - low, 5.0)
