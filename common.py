@@ -1,8 +1,9 @@
-"""Helpers shared by rpo_trukan.py, rpo_kan.py and rpo_sinekan.py.
+"""What every rpo_*.py file uses and none of them defines: not the algorithm.
 
-Only what all three algorithm files need and none of them defines: the vectorised MuJoCo
-Playground env with auto-reset and termination/truncation flags, a jitted evaluator, run
-directories and logging, atomic checkpoints, and the Figure-2-style plot.
+The vectorised MuJoCo Playground env (auto-reset from a pool of fresh starts, termination
+and truncation flags), observation and reward normalisation, a jitted evaluator, the run
+harness (CLI from a Config, the eval/checkpoint/log loop, resume, sharding, several hosts),
+run directories and logging, atomic checkpoints, the Figure-2-style plot and the table.
 
     python common.py plot runs/a runs/b -o fig.png
     python common.py table runs/a runs/b
