@@ -153,11 +153,13 @@ def _records(run_dir):
     return [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
 
 
-def _same(records_a, records_b, keys=("eval_return_mean", "policy_loss", "value_loss", "entropy")):
+def _same(records_a, records_b, keys=("eval_return_mean", "policy_loss", "value_loss", "entropy"),
+          atol=1e-6, rtol=1e-4):
     for a, b in zip(records_a, records_b, strict=True):
         assert (a["seed"], a["env_steps"]) == (b["seed"], b["env_steps"])
         for key in keys:
-            assert a[key] == pytest.approx(b[key], rel=1e-4, abs=1e-6), key
+            if key in a or key in b:  # the step-0 record holds the evaluation alone
+                assert a[key] == pytest.approx(b[key], rel=rtol, abs=atol), key
 
 
 @pytest.fixture(scope="module")
@@ -206,7 +208,9 @@ def test_seeds_sharded_over_four_devices_match_the_single_device_run(three_seeds
     _finished_on_four_devices(_start_on_four_cpu_devices(TWO_CHUNKS + ["--num-seeds", "4"],
                                                          tmp_path / "four"))
     sharded = [r for r in _records(tmp_path / "four") if r["seed"] < 3]
-    _same(_first_chunk(sharded), _first_chunk(_records(three_seeds)))
+    # Measured at d0eefc4: 2e-5 apart on a first-chunk eval return of 0.013 (of at most 50 per
+    # episode) and 1.3e-4 relative on the value loss; the seed-sharded program sums in its order.
+    _same(_first_chunk(sharded), _first_chunk(_records(three_seeds)), atol=1e-4, rtol=5e-3)
 
 
 def test_envs_sharded_over_four_devices_match_the_single_device_run(tmp_path):
