@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 NOW := $(shell date +%Y%m%d-%H%M%S)
 
-.PHONY: install test run plot bench reproduce clean
+.PHONY: install test run render-libs plot bench reproduce clean
 
 install: $(STAMP)
 
@@ -15,7 +15,7 @@ $(STAMP): requirements.txt
 	$(BIN)/pip install -q -r requirements.txt
 	touch $(STAMP)
 
-test: install
+test: install render-libs
 	$(BIN)/python -m pytest -q --durations=10 tests
 
 # CPU-sized TruKAN-RPO on HumanoidStand (about 10 minutes on 2 cores). On a GPU run
@@ -23,6 +23,12 @@ test: install
 run: install
 	$(BIN)/python rpo_trukan.py --task stand --num-envs 64 --num-eval-envs 8 \
 	  --total-steps 262144 --eval-every 65536 --run-dir runs/make-run-$(NOW)
+
+# MuJoCo's offscreen renderer (common.py video) needs an EGL: Mesa's (software) on a CPU
+# machine, the NVIDIA driver's on a GPU one. Installed from Debian's packages where missing.
+render-libs:
+	@ldconfig -p | grep -q 'libEGL_mesa\|libEGL_nvidia' || \
+	  { apt-get update -q && apt-get install -y -q libegl1 libegl-mesa0 libgl1-mesa-dri; }
 
 # Figure-2-style plot of every run under runs/ (override RUNS=... OUT=...).
 RUNS ?= $(wildcard runs/*)

@@ -3,10 +3,13 @@
 The vectorised MuJoCo Playground env (auto-reset from a pool of fresh starts, termination
 and truncation flags), observation and reward normalisation, a jitted evaluator, the run
 harness (CLI from a Config, the eval/checkpoint/log loop, resume, sharding, several hosts),
-run directories and logging, atomic checkpoints, the Figure-2-style plot and the table.
+run directories and logging, atomic checkpoints, the Figure-2-style plot and the table, and
+what a trained policy looks like (its KAN edge functions, a rendered episode).
 
     python common.py plot runs/a runs/b -o fig.png
     python common.py table runs/a runs/b
+    python common.py edges runs/a -o edges.png
+    python common.py video runs/a -o episode.mp4
 """
 
 from __future__ import annotations
@@ -26,6 +29,17 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+
+def gl_backend() -> str:
+    """MuJoCo's headless OpenGL: EGL (the NVIDIA driver's on a GPU machine, Mesa's software
+    llvmpipe on a CPU one), or OSMesa where no libEGL is installed."""
+    import ctypes.util
+
+    return "egl" if ctypes.util.find_library("EGL") else "osmesa"
+
+
+os.environ.setdefault("MUJOCO_GL", gl_backend())  # read once, when mujoco is first imported
 
 # ---------------------------------------------------------------------------------------------
 # Env
@@ -270,7 +284,9 @@ def make_evaluator(env: VecEnv, policy_fn: PolicyFn) -> Callable[[Any, jax.Array
     """A jitted `evaluate(params, key)` running one episode in each of env.num_envs envs.
 
     Each episode runs until it terminates or reaches env.episode_length steps; the result
-    holds mean/std/min/max episode return and mean episode length.
+    holds mean/std/min/max episode return and mean episode length, and under "episode" the
+    first env's raw observations and qpos at every step with its length (what `edges` and
+    `video` look at: recording them costs no extra program, a few kB per evaluation).
     """
 
     def evaluate(params: Any, key: jax.Array) -> dict:
@@ -283,19 +299,22 @@ def make_evaluator(env: VecEnv, policy_fn: PolicyFn) -> Callable[[Any, jax.Array
 
         def step(carry, step_key):
             inner, alive, totals, lengths = carry
-            action = policy_fn(params, _finite(inner.obs), step_key)
+            obs = _finite(inner.obs)
+            seen = (obs[0], inner.data.qpos[0])
+            action = policy_fn(params, obs, step_key)
             with _physics_precision():
                 inner = jax.vmap(env.env.step)(inner, action)
             reward, terminated = _reward_and_termination(inner)
             totals = totals + jnp.where(alive, reward, 0.0)
             lengths = lengths + alive
             alive = alive & ~terminated
-            return (inner, alive, totals, lengths), None
+            return (inner, alive, totals, lengths), seen
 
         step_keys = jax.random.split(key, env.episode_length)
-        (_, _, totals, lengths), _ = jax.lax.scan(step, (inner, alive, totals, lengths),
-                                                  step_keys)
+        (_, _, totals, lengths), (obs, qpos) = jax.lax.scan(
+            step, (inner, alive, totals, lengths), step_keys)
         return {
+            "episode": {"obs": obs, "qpos": qpos, "length": lengths[0]},
             "eval_return_mean": totals.mean(),
             "eval_return_std": totals.std(),
             "eval_return_min": totals.min(),
@@ -532,8 +551,9 @@ def load_checkpoint(path: str | os.PathLike, like: Any) -> tuple[Any, dict]:
         raise CheckpointError(f"checkpoint {path} holds a different tree than expected "
                               f"({len(header['leaf_names'])} leaves, expected {len(names)})")
     for name, (_, want), got in zip(names, expected, stored):
-        want = np.asarray(want)
-        if want.shape != got.shape or want.dtype != got.dtype:
+        if not hasattr(want, "dtype"):  # like may hold shapes (jax.eval_shape) or arrays
+            want = np.asarray(want)
+        if tuple(want.shape) != got.shape or want.dtype != got.dtype:
             raise CheckpointError(f"checkpoint {path}: leaf {name} is {got.dtype}{list(got.shape)},"
                                   f" expected {want.dtype}{list(want.shape)}")
     tree = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in stored])
@@ -611,7 +631,7 @@ def parse_args(config_cls: type, argv: list[str] | None = None, description: str
 # Flags that may differ when a run is resumed: where it lives and how long it goes on.
 RESUMABLE_CHANGES = ("run_dir", "total_steps")
 # What config.json holds besides the flags (see run_config).
-DERIVED_KEYS = {"model", "hidden", "policy_params", "value_params", "knot_params"}
+DERIVED_KEYS = {"model", "algorithm", "hidden", "policy_params", "value_params", "knot_params"}
 
 
 def resume_config(config_cls: type, run_dir: Path, overrides: dict) -> tuple[Any, str]:
@@ -636,9 +656,11 @@ def resume_config(config_cls: type, run_dir: Path, overrides: dict) -> tuple[Any
 
 
 def run_config(trainer: Any) -> dict:
-    """What config.json records: every flag plus the derived model, width and counts."""
-    return {**dataclasses.asdict(trainer.cfg), "model": trainer.model, "hidden": trainer.hidden,
-            **trainer.sizes}
+    """What config.json records: every flag plus the derived model, the rpo file that ran it
+    (for `edges` and `video`), the width and the counts."""
+    algorithm = Path(algorithm_module(trainer).__file__).stem
+    return {**dataclasses.asdict(trainer.cfg), "model": trainer.model, "algorithm": algorithm,
+            "hidden": trainer.hidden, **trainer.sizes}
 
 
 def default_run_dir(trainer: Any) -> str:
@@ -761,13 +783,16 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
     progress = Progress(total * cfg.num_seeds,
                         start_step=done_chunks * steps_per_chunk * cfg.num_seeds)
 
+    latest = {}  # the last evaluation's recorded episodes and state, for edges.png
+
     def evaluate_and_save(runner, chunks_done: int, metrics: dict, train_seconds: float):
         """Evaluate, check, checkpoint and log the state after chunks_done chunks."""
         env_steps = chunks_done * steps_per_chunk
         eval_start = time.time()
         stats = fetch(evaluate(runner, chunk_eval_keys(chunks_done)))
+        latest["episode"] = stats.pop("episode")
         timing = {"train_seconds": train_seconds, "eval_seconds": time.time() - eval_start}
-        host_runner = fetch(resume_state(runner))  # what a checkpoint keeps
+        host_runner = latest["runner"] = fetch(resume_state(runner))  # what a checkpoint keeps
         check_finite(metrics, host_runner, env_steps, run_dir)
         sps = progress.sps(env_steps * cfg.num_seeds)
         records = [{"seed": seed, "env_steps": env_steps, "wall_time": time.time() - start,
@@ -800,6 +825,11 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
         f"{history[-1]['env_steps']:,}" + (" (mean over seeds)" if cfg.num_seeds > 1 else ""))
     if main:
         plot_runs([str(run_dir)], run_dir / "learning_curve.png")
+        module = algorithm_module(trainer)
+        if hasattr(module, "edge_functions"):  # seed 0's actor on its last evaluation episode
+            params, stats, episode = (jax.tree_util.tree_map(lambda x: x[0], t) for t in (
+                latest["runner"].params, latest["runner"].obs_stats, latest["episode"]))
+            write_edges(module, trainer, params, stats, episode, run_dir / "edges.png")
     log(f"done in {format_seconds(time.time() - start)}; wrote {run_dir}")
     return runner, run_dir
 
@@ -956,6 +986,213 @@ def _task_order(task: str):
     return (order.index(task) if task in order else len(order), task)
 
 
+# ---------------------------------------------------------------------------------------------
+# What a trained policy looks like: its first layer's edge functions, a video of an episode
+# ---------------------------------------------------------------------------------------------
+
+
+def algorithm_module(trainer: Any):
+    """The rpo_*.py module that built `trainer` (its Config's module)."""
+    return sys.modules[type(trainer.cfg).__module__]
+
+
+def run_module(run_dir: Path):
+    """The rpo_*.py module that wrote a run directory (config.json names it)."""
+    import importlib
+
+    path = run_dir / "config.json"
+    if not path.exists():
+        raise CheckpointError(f"{run_dir} is not a run directory ({path} does not exist)")
+    algorithm = json.loads(path.read_text()).get("algorithm")
+    if algorithm is None:
+        raise CheckpointError(f"{path} does not name the rpo file that wrote it")
+    return importlib.import_module(algorithm)
+
+
+def load_trained(run_dir: str | os.PathLike, **overrides) -> tuple[Any, Any]:
+    """(trainer, runner) of a run directory's checkpoint, the runner's env states left as
+    shapes (only the parameters and statistics are read). `overrides` replace flags that
+    only shape the rebuilt trainer (num_eval_envs)."""
+    run_dir = Path(run_dir)
+    module = run_module(run_dir)
+    cfg, saved_model = resume_config(module.Config, run_dir, {})
+    trainer = module.make_train(dataclasses.replace(cfg, **overrides))
+    like = jax.eval_shape(lambda: init_runners(trainer))
+    runner, meta = load_checkpoint(run_dir / "checkpoint.npz", like)
+    if meta.get("model") != saved_model:
+        raise CheckpointError(f"{run_dir / 'checkpoint.npz'} is from {meta.get('model')}, "
+                              f"config.json says {saved_model}")
+    return trainer, runner
+
+
+def evaluation_episode(trainer: Any, runner: Any, seed: int = 0) -> dict:
+    """One deterministic evaluation episode of seed index `seed`: obs, qpos, length."""
+    params, stats = (jax.tree_util.tree_map(lambda x: x[seed], t)
+                     for t in (runner.params, runner.obs_stats))
+    evaluate = jax.jit(lambda p, s, k: trainer.evaluate(runner._replace(params=p, obs_stats=s), k))
+    return jax.device_get(evaluate(params, stats, jax.random.PRNGKey(1_000_003))["episode"])
+
+
+def edge_curves(module: Any, actor: dict, stats: ObsStats, obs: jax.Array, cfg: Any,
+                points: int = 200) -> dict:
+    """The actor's first layer over the observations `obs` (T, I) of one episode: what each
+    edge saw (inputs (T, I)), phi_io on a grid over that range (grid (points, I), phi
+    (points, I, O)), and importance (I, O), the spread (std) of phi_io over the episode,
+    pykan's edge score; knots and initial_knots where the layer has them."""
+    edges = module.edge_functions(actor["layer0"], normalize_obs(stats, obs), cfg)
+    inputs = edges["inputs"]
+    low, high = inputs.min(0), inputs.max(0)
+    pad = jnp.where(high - low > 1e-6, 0.0, 0.5)  # an input that never moved: a unit window
+    grid = (low - pad) + (high - low + 2 * pad) * jnp.linspace(0.0, 1.0, points)[:, None]
+    curves = {"inputs": inputs, "grid": grid, "phi": edges["phi"](grid),
+              "importance": edges["phi"](inputs).std(0)}
+    curves.update({k: edges[k] for k in ("knots", "initial_knots") if k in edges})
+    return jax.device_get(curves)
+
+
+def edge_knots(curves: dict, name: str, i: int, o: int) -> np.ndarray | None:
+    """The knots of edge (i, o): shared (I, K) or per output (I, O, K); None if none."""
+    knots = curves.get(name)
+    if knots is None:
+        return None
+    return knots[i] if knots.ndim == 2 else knots[i, o]
+
+
+def plot_edges(curves: dict, out: str | os.PathLike, title: str, top: int = 16) -> None:
+    """The `top` most important edges, each its phi over the observed inputs with their
+    histogram beneath and the knots marked (dashed: where learnable knots started), and
+    the importance of every (observation, hidden unit) edge as a heat map."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    importance = curves["importance"]
+    order = np.argsort(importance, axis=None)[::-1][:top]
+    cols = min(4, len(order))
+    rows = -(-len(order) // cols)
+    fig = plt.figure(figsize=(3 * cols + 6, 2.4 * rows + 0.6), layout="constrained")
+    left, right = fig.subfigures(1, 2, width_ratios=[3 * cols, 6])
+    axes = np.atleast_1d(left.subplots(rows, cols, squeeze=False)).ravel()
+    for ax, flat in zip(axes, order):
+        i, o = np.unravel_index(flat, importance.shape)
+        ax.plot(curves["grid"][:, i], curves["phi"][:, i, o], color="C0")
+        hist = ax.twinx()
+        hist.hist(curves["inputs"][:, i], bins=30, color="0.6", alpha=0.5)
+        hist.set_ylim(0, hist.get_ylim()[1] * 4)  # the histogram fills the lowest quarter
+        hist.set_yticks([])
+        knots, initial = (edge_knots(curves, name, i, o) for name in ("knots", "initial_knots"))
+        moved = initial is not None and not np.allclose(knots, initial)
+        for marks, style in ((knots, "--"), (initial if moved else None, ":")):
+            for t in [] if marks is None else marks:
+                ax.axvline(t, color="C3", ls=style, lw=0.8, alpha=0.7)
+        ax.set_title(f"obs {i} -> hidden {o} (spread {importance[i, o]:.3f})", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.set_xlim(curves["grid"][0, i], curves["grid"][-1, i])
+    for ax in axes[len(order):]:
+        ax.axis("off")
+    for ax in axes[len(order) - cols:len(order)]:
+        ax.set_xlabel("edge input u (normalised obs, after any LayerNorm)", fontsize=7)
+    left.suptitle(f"{title}: top {len(order)} edges of the actor's first layer, phi(u) over one "
+                  "evaluation episode (grey: inputs; red: knots, dotted: initial)", fontsize=9)
+    ax = right.subplots()
+    image = ax.imshow(importance.T, aspect="auto", cmap="viridis", interpolation="nearest")
+    ax.set_xlabel("observation index")
+    ax.set_ylabel("hidden unit")
+    ax.set_title("edge importance (std of phi over the episode)", fontsize=9)
+    right.colorbar(image, ax=ax)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+
+
+def write_edges(module: Any, trainer: Any, params: dict, stats: ObsStats, episode: dict,
+                out: str | os.PathLike, top: int = 16) -> None:
+    """edges.png of one seed's actor on one recorded evaluation episode."""
+    obs = episode["obs"][:max(int(episode["length"]), 1)]
+    curves = edge_curves(module, params["actor"], stats, obs, trainer.cfg)
+    plot_edges(curves, out, f"{trainer.model}-RPO on {trainer.env.name}", top)
+
+
+def render_frames(trainer: Any, qpos: np.ndarray, width: int, height: int,
+                  camera: int | str) -> list[np.ndarray]:
+    """RGB frames of the env's model at each qpos, printing frames done and frames/s."""
+    import mujoco
+
+    model = trainer.env.env.mj_model
+    model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+    model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+    data = mujoco.MjData(model)
+    frames, start = [], time.time()
+    with mujoco.Renderer(model, height, width) as renderer:
+        for n, q in enumerate(qpos, 1):
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=camera)
+            frames.append(renderer.render())
+            if n % 100 == 0 or n == len(qpos):
+                print(f"rendered {n}/{len(qpos)} frames, {n / (time.time() - start):.1f} "
+                      "frames/s", flush=True)
+    return frames
+
+
+def write_video(frames: list[np.ndarray], out: Path, fps: float) -> Path:
+    """mp4 through ffmpeg (on PATH, or imageio-ffmpeg's); a gif beside it where there is none."""
+    import shutil
+    import subprocess
+
+    ffmpeg = shutil.which("ffmpeg")
+    if ffmpeg is None:
+        try:
+            import imageio_ffmpeg
+
+            ffmpeg = imageio_ffmpeg.get_ffmpeg_exe()
+        except (ImportError, RuntimeError):
+            ffmpeg = None
+    if ffmpeg is None or out.suffix == ".gif":
+        from PIL import Image
+
+        out = out.with_suffix(".gif")
+        images = [Image.fromarray(f) for f in frames]
+        images[0].save(out, save_all=True, append_images=images[1:], loop=0,
+                       duration=max(20, round(1000 / fps)))
+        return out
+    height, width, _ = frames[0].shape
+    command = [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
+               "-s", f"{width}x{height}", "-r", f"{fps:g}", "-i", "-", "-pix_fmt", "yuv420p",
+               "-vcodec", "libx264", str(out)]
+    subprocess.run(command, input=np.stack(frames).tobytes(), check=True)
+    return out
+
+
+def edges_command(args: argparse.Namespace) -> str:
+    module = run_module(Path(args.run_dir))
+    if not hasattr(module, "edge_functions"):
+        raise CheckpointError(f"{args.run_dir} is a {module.__name__}.py run: its network has "
+                              "no edge functions to draw (an MLP's units are not univariate)")
+    trainer, runner = load_trained(args.run_dir, num_eval_envs=1)
+    episode = evaluation_episode(trainer, runner)
+    params, stats = (jax.tree_util.tree_map(lambda x: x[0], t)
+                     for t in (runner.params, runner.obs_stats))
+    write_edges(module, trainer, params, stats, episode, args.out, args.top)
+    return f"wrote {args.out}"
+
+
+def video_command(args: argparse.Namespace) -> str:
+    if args.width % 2 or args.height % 2:
+        raise ValueError(f"--width and --height must be even (H.264), got {args.width}x{args.height}")
+    trainer, runner = load_trained(args.run_dir, num_eval_envs=1)
+    episode = evaluation_episode(trainer, runner)
+    qpos = episode["qpos"][:max(min(int(episode["length"]), args.steps), 1)]
+    camera = args.camera
+    if camera is None:  # the model's first camera (DM Control's track the body), else free
+        camera = 0 if trainer.env.env.mj_model.ncam else -1
+    elif camera.lstrip("-").isdigit():
+        camera = int(camera)
+    frames = render_frames(trainer, qpos, args.width, args.height, camera)
+    written = write_video(frames, Path(args.out), 1.0 / trainer.env.env.dt)
+    return f"wrote {written} ({len(frames)} frames, {args.width}x{args.height})"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -966,15 +1203,36 @@ def main(argv: list[str] | None = None) -> int:
     table.add_argument("run_dirs", nargs="*", help="run directories with config.json and metrics.jsonl")
     table.add_argument("--paper-grid", action="store_true",
                        help="also list the paper's tasks x models that have no run (not run yet)")
+    edges = commands.add_parser("edges", help="the actor's first-layer edge functions of a run "
+                                              "(KAN models) as a PNG")
+    edges.add_argument("run_dir", help="run directory with config.json and checkpoint.npz")
+    edges.add_argument("-o", "--out", default="edges.png", help="output PNG (default edges.png)")
+    edges.add_argument("--top", type=int, default=16, help="edges to draw, most important first")
+    video = commands.add_parser("video", help="render one deterministic evaluation episode")
+    video.add_argument("run_dir", help="run directory with config.json and checkpoint.npz")
+    video.add_argument("-o", "--out", default="episode.mp4",
+                       help="output .mp4 (.gif where no ffmpeg is found, or if asked for)")
+    video.add_argument("--steps", type=int, default=EPISODE_LENGTH, help="env steps to render")
+    video.add_argument("--width", type=int, default=480, help="frame width (even)")
+    video.add_argument("--height", type=int, default=360, help="frame height (even)")
+    video.add_argument("--camera", default=None,
+                       help="camera name or id (default: the model's first camera, else free)")
     args = parser.parse_args(argv)
     try:
+        if args.command in ("edges", "video"):
+            if args.command == "edges" and args.top < 1:
+                parser.error(f"--top must be positive, got {args.top}")
+            if args.command == "video" and min(args.steps, args.width, args.height) < 1:
+                parser.error("--steps, --width and --height must be positive")
+            print((edges_command if args.command == "edges" else video_command)(args))
+            return 0
         if args.command == "table":
             if not (args.run_dirs or args.paper_grid):
                 parser.error("table needs run directories (or --paper-grid)")
             print(results_table(args.run_dirs, args.paper_grid))
             return 0
         plot_runs(args.run_dirs, args.out)
-    except (FileNotFoundError, KeyError, json.JSONDecodeError) as err:
+    except (FileNotFoundError, KeyError, json.JSONDecodeError, ValueError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"wrote {args.out}")

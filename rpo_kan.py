@@ -202,6 +202,23 @@ def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
     return jax.nn.silu(x) @ layer["base_weight"] + jnp.einsum("bif,iof->bo", bases, weights)
 
 
+def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
+    """One layer's edges for `common.py edges`: x (B, I) its inputs -> the values the edges
+    see (after the LayerNorm, if any) and phi, a function (G, I) -> (G, I, O) evaluating
+    every phi_io(u) = w_io silu(u) + s_io sum_f c_iof B_f(u), with the grid points."""
+    u = layer_norm(x, layer["ln_scale"], layer["ln_bias"]) if cfg.layer_norm else x
+    weights = layer["spline_weight"] * layer["spline_scaler"][..., None]
+
+    def phi(grid):
+        bases = bspline_basis(grid, spline_grid(cfg), cfg.order)  # (G, I, G+k)
+        splines = jnp.einsum("gif,iof->gio", bases, weights)
+        return jax.nn.silu(grid)[..., None] * layer["base_weight"] + splines
+
+    grid_points = jnp.linspace(cfg.grid_low, cfg.grid_high, cfg.grid + 1)
+    return {"inputs": u, "knots": jnp.broadcast_to(grid_points, (x.shape[-1], cfg.grid + 1)),
+            "phi": phi}
+
+
 def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
     sizes = [in_size, hidden, hidden, out_size]
     keys = jax.random.split(key, 3)

@@ -193,6 +193,16 @@ def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
     return jnp.einsum("big,iog->bo", basis, layer["amplitude"]) + layer["bias"]
 
 
+def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
+    """One layer's edges for `common.py edges`: x (B, I) its inputs -> the values the edges
+    see (after the LayerNorm, if any) and phi, a function (G, I) -> (G, I, O) evaluating
+    every phi_io(u) = sum_g A_iog sin(w_g u + p_ig) (the bias belongs to the node)."""
+    u = layer_norm(x, layer["ln_scale"], layer["ln_bias"]) if cfg.layer_norm else x
+    phases = sine_phases(x.shape[-1], cfg.grid)
+    return {"inputs": u, "phi": lambda grid: jnp.einsum(
+        "gij,ioj->gio", sinekan_basis(grid, layer["freq"], phases), layer["amplitude"])}
+
+
 def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
     sizes = [in_size, hidden, hidden, out_size]
     keys = jax.random.split(key, 3)

@@ -236,6 +236,19 @@ def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
     return powers + truncated + layer["bias"]
 
 
+def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
+    """One layer's edges for `common.py edges`: x (B, I) its inputs -> the values the edges
+    see (after the LayerNorm) and phi, a function (G, I) -> (G, I, O) evaluating every
+    phi_io(u) = sum_f coef_iof basis_f(u) (the bias belongs to the node), with the knots."""
+    u = layer_norm(x, layer["ln_scale"], layer["ln_bias"]) if cfg.layer_norm else x
+    knots = layer_knots(layer, cfg)
+    pattern = "gif,iof->gio" if knots.ndim == 2 else "giof,iof->gio"
+    return {"inputs": u, "knots": knots,
+            "initial_knots": jnp.broadcast_to(fixed_knots(cfg), knots.shape),
+            "phi": lambda grid: jnp.einsum(pattern, trukan_basis(grid, knots, cfg.order),
+                                           layer["coef"])}
+
+
 def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
     sizes = [in_size, hidden, hidden, out_size]
     keys = jax.random.split(key, 3)

@@ -148,7 +148,10 @@ def test_end_to_end_writes_finite_metrics_and_a_checkpoint(module, tmp_path, cap
         assert record["device"] == jax.devices()[0].device_kind
     chex.assert_tree_all_finite(runner.params)
     assert (run_dir / "checkpoint.npz").exists() and (run_dir / "learning_curve.png").exists()
-    assert json.loads((run_dir / "config.json").read_text())["model"] == module.model_name(cfg)
+    # every KAN run draws its edge functions; an MLP has none
+    assert (run_dir / "edges.png").exists() == (module is not rpo_mlp)
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["model"] == module.model_name(cfg) and config["algorithm"] == module.__name__
 
 
 def test_mlp_is_cleanrls_orthogonal_tanh_net_at_the_value_budget():
