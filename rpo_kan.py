@@ -154,17 +154,24 @@ def spline_grid(cfg: Config) -> jax.Array:
 
 
 def bspline_basis(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
-    """Cox-de Boor: x (B, I), knots (T,) -> (B, I, T - order - 1) B-spline values.
+    """B-splines on uniform knots: x (B, I), knots (T,) equally spaced -> (B, I, T - order - 1).
 
-    Every basis function is zero (value and gradient) outside [knots[0], knots[-1]).
+    At any x only order + 1 splines are nonzero, and on a uniform grid their values depend
+    only on f, x's place in its knot interval. So the Cox-de Boor recursion runs on those
+    order + 1 values, not on all T - 1 splines (whose divisions and masks dominated the
+    layer's backward pass), and spline j takes the value whose index is cell - j. Every
+    basis function is zero (value and gradient) outside [knots[0], knots[-1]).
     """
-    x = x[..., None]
-    bases = ((x >= knots[:-1]) & (x < knots[1:])).astype(x.dtype)
-    for p in range(1, order + 1):
-        left = (x - knots[:-(p + 1)]) / (knots[p:-1] - knots[:-(p + 1)])
-        right = (knots[p + 1:] - x) / (knots[p + 1:] - knots[1:-p])
-        bases = left * bases[..., :-1] + right * bases[..., 1:]
-    return bases
+    step = knots[1] - knots[0]
+    cell = jnp.floor((x - knots[0]) / step).astype(jnp.int32)
+    f = (x - knots[jnp.clip(cell, 0, len(knots) - 1)]) / step  # in [0, 1) inside the grid
+    values = [jnp.ones_like(f)]  # degree 0: the one spline of this interval
+    for p in range(1, order + 1):  # degree p from p - 1: N_{cell-r} for r = 0..p
+        values = [((f + r) * values[r] if r < p else 0.0)
+                  + ((p + 1 - r - f) * values[r - 1] if r > 0 else 0.0) for r in range(p + 1)]
+        values = [v / p for v in values]
+    offset = cell[..., None] - jnp.arange(len(knots) - order - 1)  # (B, I, F)
+    return sum(jnp.where(offset == r, v[..., None], 0.0) for r, v in enumerate(values))
 
 
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
