@@ -18,11 +18,23 @@ $(STAMP): requirements.txt
 test: install render-libs
 	$(BIN)/python -m pytest -q --durations=10 tests
 
-# CPU-sized TruKAN-RPO on HumanoidStand (about 10 minutes on 2 cores). On a GPU run
-# `python rpo_trukan.py --task stand` for the paper's 4096 envs x 32M steps.
-run: install
-	$(BIN)/python rpo_trukan.py --task stand --num-envs 64 --num-eval-envs 8 \
-	  --total-steps 262144 --eval-every 65536 --run-dir runs/make-run-$(NOW)
+# TruKAN-RPO at the paper's walk settings on FingerSpin, CPU-sized (about 10 minutes on 2
+# cores, see README), then a video of one evaluation episode; the run directory also holds
+# learning_curve.png and edges.png. --perturb update: the paper's rollout-side perturbation
+# collapses on this task after ~1M steps (README, "Where the perturbation goes"). TASK=stand
+# (walk, run) trains the humanoid instead, at 64 envs and the paper's own perturbation (it
+# barely moves in ten CPU minutes); on a GPU run `python rpo_trukan.py --task stand`.
+TASK ?= FingerSpin
+RUN_DIR ?= runs/make-run-$(NOW)
+ifneq ($(filter stand walk run,$(TASK)),)
+RUN_SIZE := --num-envs 64 --num-eval-envs 8 --total-steps 262144 --eval-every 65536
+else
+RUN_SIZE := --perturb update --num-envs 256 --num-eval-envs 16 --total-steps 1310720 \
+  --eval-every 262144
+endif
+run: install render-libs
+	$(BIN)/python rpo_trukan.py --task $(TASK) $(RUN_SIZE) --run-dir $(RUN_DIR)
+	$(BIN)/python common.py video $(RUN_DIR) -o $(RUN_DIR)/episode.mp4
 
 # MuJoCo's offscreen renderer (common.py video) needs an EGL: Mesa's (software) on a CPU
 # machine, the NVIDIA driver's on a GPU one. Installed from Debian's packages where missing.

@@ -826,7 +826,7 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
     if main:
         plot_runs([str(run_dir)], run_dir / "learning_curve.png")
         module = algorithm_module(trainer)
-        if hasattr(module, "edge_functions"):  # seed 0's actor on its last evaluation episode
+        if hasattr(module, "edge_functions") and latest:  # seed 0 on its last eval episode
             params, stats, episode = (jax.tree_util.tree_map(lambda x: x[0], t) for t in (
                 latest["runner"].params, latest["runner"].obs_stats, latest["episode"]))
             write_edges(module, trainer, params, stats, episode, run_dir / "edges.png")
