@@ -28,6 +28,18 @@ def playground_config(task: str):
     return dm_control_suite_params.brax_ppo_config(common.resolve_task(task), "jax")
 
 
+def scale_envs(config, num_envs: int):
+    """Playground's config at num_envs training envs: batch_size scales with them (Brax needs
+    batch_size x num_minibatches to be a multiple of num_envs), every other setting stays."""
+    batch_size = config.batch_size * num_envs / config.num_envs
+    if num_envs <= 0 or batch_size != int(batch_size) or batch_size < 1:
+        raise ValueError(f"--num-envs {num_envs} does not scale Playground's batch_size "
+                         f"{config.batch_size} at {config.num_envs} envs to a whole number")
+    config.batch_size = int(batch_size)
+    config.num_envs = num_envs
+    return config
+
+
 def steps_per_update(config) -> int:
     return config.batch_size * config.unroll_length * config.num_minibatches
 
@@ -53,11 +65,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--total-steps", type=int, default=32_000_000)
     parser.add_argument("--eval-every", type=int, default=2_000_000,
                         help="env steps between evaluations (rounded to whole PPO updates)")
+    parser.add_argument("--num-envs", type=int, default=None,
+                        help="training envs (default Playground's 2048); batch_size scales with them")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--run-dir", default=None, help="default runs/brax_ppo-<task>-s<seed>-<time>")
     args = parser.parse_args(argv)
     try:
         config = playground_config(args.task)
+        if args.num_envs is not None:
+            config = scale_envs(config, args.num_envs)
         config.num_timesteps = args.total_steps
         config.num_evals = max(2, round(args.total_steps / args.eval_every) + 1)
         run_dir = common.create_run_dir(

@@ -24,3 +24,14 @@ def test_bench_tiny_writes_every_section(tmp_path, capsys):
     assert bench.main(["--tiny", "--task", "CartpoleSwingup", "--out", str(out), "--resume"]) == 0
     assert json.loads(out.read_text()) == report
     assert "env_only: kept from" in capsys.readouterr().out
+
+
+def test_brax_ppo_scales_playgrounds_batch_with_the_env_count():
+    import brax_ppo
+    import pytest
+
+    config = brax_ppo.scale_envs(brax_ppo.playground_config("FingerSpin"), 256)
+    assert (config.num_envs, config.batch_size, config.num_minibatches) == (256, 128, 32)
+    assert config.batch_size * config.num_minibatches % config.num_envs == 0  # Brax's condition
+    with pytest.raises(ValueError, match="does not scale"):
+        brax_ppo.scale_envs(brax_ppo.playground_config("FingerSpin"), 3)
