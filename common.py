@@ -576,6 +576,27 @@ def flag(default, help_text: str, **kwargs):
     return dataclasses.field(default=default, metadata={"help": help_text, **kwargs})
 
 
+def validate_flags(cfg: Any) -> None:
+    """ValueError with one clear sentence for shared flags that cannot run (the network's
+    own flags are each rpo file's validate_network)."""
+    resolve_task(cfg.task)
+    for name in ("num_seeds", "total_steps", "num_envs", "num_eval_envs", "eval_every",
+                 "unroll_length", "num_minibatches", "accumulate", "update_epochs",
+                 "episode_length"):
+        if getattr(cfg, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
+    if cfg.batch_size % cfg.num_minibatches:
+        raise ValueError(f"num_envs x unroll_length = {cfg.batch_size} is not divisible into "
+                         f"{cfg.num_minibatches} minibatches")
+    if cfg.num_minibatches % cfg.accumulate:
+        raise ValueError(f"--num-minibatches {cfg.num_minibatches} is not a multiple of "
+                         f"--accumulate {cfg.accumulate}")
+    if not 0 < cfg.min_std < cfg.max_std:
+        raise ValueError(f"need 0 < --min-std < --max-std, got {cfg.min_std}, {cfg.max_std}")
+    if cfg.hidden is not None and cfg.hidden <= 0:
+        raise ValueError(f"--hidden must be positive, got {cfg.hidden}")
+
+
 def count_params(tree: Any, leave_out: tuple[str, ...] = ()) -> int:
     """Parameters in a pytree of arrays, skipping the leaves whose dict key is in leave_out."""
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
@@ -827,9 +848,9 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
         plot_runs([str(run_dir)], run_dir / "learning_curve.png")
         module = algorithm_module(trainer)
         if hasattr(module, "edge_functions") and latest:  # seed 0 on its last eval episode
-            params, stats, episode = (jax.tree_util.tree_map(lambda x: x[0], t) for t in (
-                latest["runner"].params, latest["runner"].obs_stats, latest["episode"]))
-            write_edges(module, trainer, params, stats, episode, run_dir / "edges.png")
+            write_edges(module, trainer, seed_slice(latest["runner"].params),
+                        seed_slice(latest["runner"].obs_stats), seed_slice(latest["episode"]),
+                        run_dir / "edges.png")
     log(f"done in {format_seconds(time.time() - start)}; wrote {run_dir}")
     return runner, run_dir
 
@@ -1025,10 +1046,14 @@ def load_trained(run_dir: str | os.PathLike, **overrides) -> tuple[Any, Any]:
     return trainer, runner
 
 
+def seed_slice(tree: Any, seed: int = 0) -> Any:
+    """One seed's part of a tree whose leaves carry the seed axis first."""
+    return jax.tree_util.tree_map(lambda x: x[seed], tree)
+
+
 def evaluation_episode(trainer: Any, runner: Any, seed: int = 0) -> dict:
     """One deterministic evaluation episode of seed index `seed`: obs, qpos, length."""
-    params, stats = (jax.tree_util.tree_map(lambda x: x[seed], t)
-                     for t in (runner.params, runner.obs_stats))
+    params, stats = seed_slice(runner.params, seed), seed_slice(runner.obs_stats, seed)
     evaluate = jax.jit(lambda p, s, k: trainer.evaluate(runner._replace(params=p, obs_stats=s), k))
     return jax.device_get(evaluate(params, stats, jax.random.PRNGKey(1_000_003))["episode"])
 
@@ -1171,9 +1196,8 @@ def edges_command(args: argparse.Namespace) -> str:
                               "no edge functions to draw (an MLP's units are not univariate)")
     trainer, runner = load_trained(args.run_dir, num_eval_envs=1)
     episode = evaluation_episode(trainer, runner)
-    params, stats = (jax.tree_util.tree_map(lambda x: x[0], t)
-                     for t in (runner.params, runner.obs_stats))
-    write_edges(module, trainer, params, stats, episode, args.out, args.top)
+    write_edges(module, trainer, seed_slice(runner.params), seed_slice(runner.obs_stats),
+                episode, args.out, args.top)
     return f"wrote {args.out}"
 
 

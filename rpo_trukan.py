@@ -109,22 +109,7 @@ class Config:
 
 def validate(cfg: Config) -> None:
     """Raise ValueError with one clear sentence for a configuration that cannot run."""
-    common.resolve_task(cfg.task)
-    for name in ("num_seeds", "total_steps", "num_envs", "num_eval_envs", "eval_every",
-                 "unroll_length", "num_minibatches", "accumulate", "update_epochs",
-                 "episode_length"):
-        if getattr(cfg, name) <= 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
-    if cfg.batch_size % cfg.num_minibatches:
-        raise ValueError(f"num_envs x unroll_length = {cfg.batch_size} is not divisible into "
-                         f"{cfg.num_minibatches} minibatches")
-    if cfg.num_minibatches % cfg.accumulate:
-        raise ValueError(f"--num-minibatches {cfg.num_minibatches} is not a multiple of "
-                         f"--accumulate {cfg.accumulate}")
-    if not 0 < cfg.min_std < cfg.max_std:
-        raise ValueError(f"need 0 < --min-std < --max-std, got {cfg.min_std}, {cfg.max_std}")
-    if cfg.hidden is not None and cfg.hidden <= 0:
-        raise ValueError(f"--hidden must be positive, got {cfg.hidden}")
+    common.validate_flags(cfg)  # the flags every rpo file shares
     validate_network(cfg)
 
 
