@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 NOW := $(shell date +%Y%m%d-%H%M%S)
 
-.PHONY: install test run render-libs plot bench reproduce clean
+.PHONY: install test run render-libs plot bench reproduce reproduce-cpu clean
 
 install: $(STAMP)
 
@@ -52,7 +52,8 @@ bench: install
 	$(BIN)/python bench.py --trainers --brax --out bench.json
 
 # The paper's grid (and the MLP control), 5 seeds per program; rerunning resumes unfinished runs from their checkpoints.
-# Then Playground's Brax PPO on HumanoidWalk at the same step budget (one sitting, no resume).
+# Then Playground's Brax PPO on HumanoidWalk at 29.5M steps, the most whole eval intervals of
+# its own within the paper's 32M (one sitting, no resume).
 GRID = "trukan-fixed rpo_trukan.py" "trukan-learnable rpo_trukan.py --learnable-knots" \
        "kan rpo_kan.py" "sinekan rpo_sinekan.py" "mlp rpo_mlp.py"
 reproduce: install
@@ -65,6 +66,37 @@ reproduce: install
 	  $(BIN)/python brax_ppo.py --task walk --run-dir results/brax_ppo-walk
 	$(BIN)/python common.py plot results/* -o docs/figure2.png
 	$(BIN)/python common.py table --paper-grid results/*
+
+# The CPU grid (README, "Results on a CPU"): the five models and Brax PPO on three small DM
+# Control tasks, 3 seeds each (one vmapped program per model and task; Brax PPO one program
+# per seed), the paper's walk settings and --perturb update for every model, all at one env
+# count and step budget. Rerunning skips finished cells and resumes unfinished RPO ones from
+# their checkpoints; an unfinished Brax PPO cell restarts (Brax cannot resume). Compiled
+# programs are cached in .jax_cache, so Brax PPO's three seeds compile once.
+CPU_RESULTS ?= results/cpu
+CPU_TASKS ?= WalkerWalk CartpoleSwingup PointMass
+CPU_ENVS ?= 64
+CPU_STEPS ?= 307200
+CPU_RPO = --perturb update --num-seeds 3 --num-envs $(CPU_ENVS) --num-eval-envs 16 \
+  --total-steps $(CPU_STEPS) --eval-every 61440
+CPU_MODELS = "trukan-fixed rpo_trukan.py" "trukan-learnable rpo_trukan.py --learnable-knots" \
+       "kan rpo_kan.py" "sinekan rpo_sinekan.py" "mlp rpo_mlp.py"
+CPU_DONE = grep -qs '"env_steps": $(CPU_STEPS),' $$dir/metrics.jsonl
+reproduce-cpu: install
+	export JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache; \
+	for task in $(CPU_TASKS); do for seed in 0 1 2; do dir=$(CPU_RESULTS)/brax_ppo-$$task-s$$seed; \
+	  if $(CPU_DONE); then echo "$$dir: finished"; else rm -rf $$dir; \
+	  $(BIN)/python brax_ppo.py --task $$task --seed $$seed --num-envs $(CPU_ENVS) \
+	    --num-eval-envs 16 --total-steps $(CPU_STEPS) --eval-every $(CPU_STEPS) \
+	    --run-dir $$dir || exit 1; fi; \
+	done; for model in $(CPU_MODELS); do \
+	  set -- $$model; dir=$(CPU_RESULTS)/$$1-$$task; shift; \
+	  if $(CPU_DONE); then echo "$$dir: finished"; \
+	  elif [ -f $$dir/checkpoint.npz ]; then $(BIN)/python $$1 --resume $$dir || exit 1; \
+	  else rm -rf $$dir; $(BIN)/python "$$@" --task $$task $(CPU_RPO) --run-dir $$dir || exit 1; fi; \
+	done; done
+	$(BIN)/python common.py plot $(CPU_RESULTS)/* -o docs/cpu_grid.png
+	$(BIN)/python common.py table $(CPU_RESULTS)/*
 
 clean:
 	rm -rf $(VENV) .pytest_cache

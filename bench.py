@@ -179,6 +179,9 @@ def brax_ppo_throughput(task: str, num_envs: int, tiny: bool) -> dict:
     if tiny:
         config.batch_size, config.num_minibatches = num_envs, 4
     config.num_envs = num_envs
+    # three updates with an eval after each: Playground's 10 resets per eval would train ten
+    # updates between two evals
+    config.num_resets_per_eval = 1
     config.num_timesteps = 3 * brax_ppo.steps_per_update(config)
     config.num_evals = 4
     times, sps = [time.time()], []
@@ -186,7 +189,7 @@ def brax_ppo_throughput(task: str, num_envs: int, tiny: bool) -> dict:
     def progress(_, metrics):
         times.append(time.time())
         if "training/sps" in metrics:
-            sps.append(float(metrics["training/sps"]))
+            sps.append(brax_ppo.training_sps(metrics, config))
 
     brax_ppo.run(task, config, progress)
     return {"sps": statistics.median(sps), "compile_s": times[1] - times[0],

@@ -1,6 +1,6 @@
 """MuJoCo Playground's own Brax PPO (its DM Control config) on a humanoid: the MLP reference.
 
-    python brax_ppo.py --task walk --total-steps 32000000 --run-dir results/brax_ppo-walk
+    python brax_ppo.py --task walk --run-dir results/brax_ppo-walk
 
 Writes config.json and metrics.jsonl in the rpo_*.py format, so `python common.py plot` draws
 it beside the KAN runs, and bench.py times it. A reference only: the rpo_*.py files do not use
@@ -44,6 +44,29 @@ def steps_per_update(config) -> int:
     return config.batch_size * config.unroll_length * config.num_minibatches
 
 
+def eval_interval(config, total_steps: int, eval_every: int) -> int:
+    """The env steps between Brax PPO's evaluations nearest eval_every: Brax trains
+    max(num_resets_per_eval, 1) blocks of whole updates between two evals and runs every eval
+    interval to the end, so total_steps must be a whole number of intervals or it overshoots."""
+    block = steps_per_update(config) * max(config.num_resets_per_eval, 1)
+    interval = max(1, round(eval_every / block)) * block
+    if total_steps <= 0 or total_steps % interval:
+        raise ValueError(
+            f"Brax PPO at {config.num_envs} envs evaluates every multiple of {block:,} env steps "
+            f"({steps_per_update(config):,} per update x {max(config.num_resets_per_eval, 1)} "
+            f"resets); --total-steps {total_steps:,} is not a whole number of its "
+            f"{interval:,}-step eval intervals (e.g. {max(1, round(total_steps / interval)) * interval:,}"
+            f", or a smaller --eval-every)")
+    return interval
+
+
+def training_sps(metrics: dict, config) -> float:
+    """Env steps per training second of the last training epoch. Brax's training/sps divides
+    the steps of all num_resets_per_eval epochs by the time of one, so it is that many times
+    too high."""
+    return float(metrics.get("training/sps", 0.0)) / max(config.num_resets_per_eval, 1)
+
+
 def run(task: str, config, progress_fn, seed: int = 0):
     """Train Brax PPO with `config`; progress_fn(env_steps, metrics) at every evaluation."""
     if not hasattr(jax, "device_put_replicated"):  # removed in JAX 0.10; brax 0.14.2 calls it
@@ -62,11 +85,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--task", default="walk", help="stand, walk, run or a DM Control name")
-    parser.add_argument("--total-steps", type=int, default=32_000_000)
-    parser.add_argument("--eval-every", type=int, default=2_000_000,
-                        help="env steps between evaluations (rounded to whole PPO updates)")
+    # Brax evaluates after 10 updates (num_resets_per_eval) of 983,040 steps at 2048 envs:
+    # three such intervals are the largest budget within the paper's 32M
+    parser.add_argument("--total-steps", type=int, default=29_491_200,
+                        help="env steps; a whole number of eval intervals (Brax overshoots others)")
+    parser.add_argument("--eval-every", type=int, default=9_830_400,
+                        help="env steps between evaluations (rounded to Brax's blocks of updates)")
     parser.add_argument("--num-envs", type=int, default=None,
                         help="training envs (default Playground's 2048); batch_size scales with them")
+    parser.add_argument("--num-eval-envs", type=int, default=128,
+                        help="evaluation episodes per eval (Brax's default 128)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--run-dir", default=None, help="default runs/brax_ppo-<task>-s<seed>-<time>")
     args = parser.parse_args(argv)
@@ -75,7 +103,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.num_envs is not None:
             config = scale_envs(config, args.num_envs)
         config.num_timesteps = args.total_steps
-        config.num_evals = max(2, round(args.total_steps / args.eval_every) + 1)
+        config.num_eval_envs = args.num_eval_envs
+        config.num_evals = args.total_steps // eval_interval(config, args.total_steps,
+                                                             args.eval_every) + 1
         run_dir = common.create_run_dir(
             args.run_dir or f"runs/brax_ppo-{args.task}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}",
             {"model": MODEL, "task": args.task, "seed": args.seed, **config.to_dict()})
@@ -87,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def log(env_steps, metrics):
         record = {"seed": args.seed, "env_steps": int(env_steps), "wall_time": time.time() - start,
-                  "sps": float(metrics.get("training/sps", 0.0)),
+                  "sps": training_sps(metrics, config),
                   "eval_return_mean": float(metrics["eval/episode_reward"]),
                   "eval_return_std": float(metrics.get("eval/episode_reward_std", 0.0)),
                   "device": jax.devices()[0].device_kind}

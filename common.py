@@ -972,11 +972,10 @@ PAPER_MODELS = ("TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN")
 
 
 def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
-    """Markdown table per task and model: return at the last eval (mean over seeds), peak of
-    the seed-mean curve, seeds, steps reached (at which every seed has an eval) and the cards
-    that ran it. With paper_grid, the paper's cells that have no run say "not run yet"."""
-    lines = ["| task | model | last eval return | peak return | seeds | steps reached | card |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    """A markdown table per task, a row per model: eval return at the last eval and at each
+    seed's peak (mean over seeds, min - max over them), seeds, steps reached (at which every
+    seed has an eval), training steps/s, wall time and the cards that ran it. With
+    paper_grid, the paper's cells that have no run say "not run yet"."""
     runs = load_runs(run_dirs)
     curves = seed_curves(runs)
     cells = set(curves)
@@ -984,17 +983,55 @@ def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
         cells |= {(task, model) for task in HUMANOID_TASKS for model in PAPER_MODELS}
         cells |= {(task, "MLP") for task in HUMANOID_TASKS}  # rpo_mlp.py: our control
         cells.add(("walk", "Brax-PPO"))  # brax_ppo.py: Playground's own PPO on HumanoidWalk
-    for task, model in sorted(cells, key=lambda k: (_task_order(k[0]), k[1])):
-        name = HUMANOID_TASKS.get(task, task)
-        if (task, model) not in curves:
-            lines.append(f"| {name} | {model} |{' not run yet |' * 5}")
-            continue
-        steps, mean, low, high = aggregate(curves[(task, model)])
-        spread = f" ({low[-1]:.1f} - {high[-1]:.1f})" if len(curves[(task, model)]) > 1 else ""
-        lines.append(f"| {name} | {model} | {mean[-1]:.1f}{spread} | {mean.max():.1f} | "
-                     f"{len(curves[(task, model)])} | {steps[-1] / 1e6:.1f}M | "
-                     f"{run_cards(runs[(task, model)]) or 'not recorded'} |")
-    return "\n".join(lines)
+    tables = []
+    for task in sorted({task for task, _ in cells}, key=_task_order):
+        lines = [f"#### {HUMANOID_TASKS.get(task, task)}", "",
+                 "| model | last eval return | peak eval return | seeds | steps reached | "
+                 "train steps/s | wall time | card |", "| --- |" + " --- |" * 7]
+        for model in sorted(model for cell_task, model in cells if cell_task == task):
+            if (task, model) not in curves:
+                lines.append(f"| {model} |{' not run yet |' * 7}")
+                continue
+            seeds = curves[(task, model)]
+            steps, mean, _, _ = aggregate(seeds)
+            last = [returns[len(steps) - 1] for _, returns in seeds]
+            peak = [returns[:len(steps)].max() for _, returns in seeds]
+            lines.append(f"| {model} | {_mean_and_range(last)} | {_mean_and_range(peak)} | "
+                         f"{len(seeds)} | {steps[-1] / 1e6:.2f}M | "
+                         f"{_train_rate(runs[(task, model)])} | "
+                         f"{_wall_time(runs[(task, model)])} | "
+                         f"{run_cards(runs[(task, model)]) or 'not recorded'} |")
+        tables.append("\n".join(lines))
+    return "\n\n".join(tables)
+
+
+def _mean_and_range(values: list[float]) -> str:
+    mean = f"{np.mean(values):.1f}"
+    return mean if len(values) == 1 else f"{mean} ({min(values):.1f} - {max(values):.1f})"
+
+
+def _train_rate(runs_of_key: list[list[dict]]) -> str:
+    """Median over eval intervals of env steps per training second (all seeds a program
+    trains together; Brax PPO's own training/sps, one seed per program)."""
+    rates = []
+    for run in runs_of_key:
+        seeds = len({r["seed"] for r in run})
+        by_step = {r["env_steps"]: r for r in run}  # the seeds of one eval share its timing
+        previous = 0
+        for steps, record in sorted(by_step.items()):
+            if record.get("train_seconds"):
+                rates.append(seeds * (steps - previous) / record["train_seconds"])
+            elif "train_seconds" not in record and record.get("sps") and steps:
+                rates.append(record["sps"])
+            previous = steps
+    return f"{np.median(rates):,.0f}" if rates else "not recorded"
+
+
+def _wall_time(runs_of_key: list[list[dict]]) -> str:
+    """Compile, training and evaluation of every seed: the programs' wall times summed."""
+    times = [max(r["wall_time"] for r in run) for run in runs_of_key
+             if all("wall_time" in r for r in run)]
+    return format_seconds(sum(times)) if len(times) == len(runs_of_key) else "not recorded"
 
 
 def run_cards(runs_of_key: list[list[dict]]) -> str:

@@ -35,3 +35,17 @@ def test_brax_ppo_scales_playgrounds_batch_with_the_env_count():
     assert config.batch_size * config.num_minibatches % config.num_envs == 0  # Brax's condition
     with pytest.raises(ValueError, match="does not scale"):
         brax_ppo.scale_envs(brax_ppo.playground_config("FingerSpin"), 3)
+
+
+def test_brax_ppo_budget_must_be_whole_eval_intervals_so_it_does_not_overshoot():
+    import brax_ppo
+    import pytest
+
+    config = brax_ppo.scale_envs(brax_ppo.playground_config("FingerSpin"), 128)
+    # 64 x 30 x 32 = 61,440 steps per update, 10 resets (update blocks) per eval
+    assert brax_ppo.eval_interval(config, 1_228_800, 614_400) == 614_400
+    assert brax_ppo.eval_interval(config, 1_228_800, 100_000) == 614_400
+    assert brax_ppo.eval_interval(config, 1_228_800, 1_300_000) == 1_228_800
+    with pytest.raises(ValueError, match=r"not a whole number .* \(e\.g\. 1,228,800, or a small"):
+        brax_ppo.eval_interval(config, 1_000_000, 614_400)
+    assert brax_ppo.training_sps({"training/sps": 5000.0}, config) == 500.0

@@ -269,9 +269,29 @@ def test_table_command_gives_last_and_peak_return_seeds_and_steps(tmp_path):
                              *(str(tmp_path / n) for n in "abc")], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     rows = result.stdout.strip().splitlines()
-    assert rows[2] == "| HumanoidWalk | KAN | 52.0 | 52.0 | 1 | 5.0M | not recorded |"
-    # mean curve 12.5, 22.5, 32.5, 42.5, (50 + 1) / 2 = 25.5: peak 42.5, last 25.5 (1.0 - 50.0)
-    assert rows[3] == ("| HumanoidWalk | TruKAN-Fixed | 25.5 (1.0 - 50.0) | 42.5 | 2 | 5.0M |"
+    assert rows[0] == "#### HumanoidWalk"
+    assert rows[4] == "| KAN | 52.0 | 52.0 | 1 | 5.00M |" + " not recorded |" * 3
+    # seed 0 ends at its peak 50, seed 1 peaks at 45 and ends at 1
+    assert rows[5] == ("| TruKAN-Fixed | 25.5 (1.0 - 50.0) | 47.5 (45.0 - 50.0) | 2 | 5.00M |"
+                       + " not recorded |" * 3)
+
+
+def test_table_gives_training_steps_per_second_and_wall_time_of_both_record_kinds(tmp_path):
+    rpo, brax = tmp_path / "rpo", tmp_path / "brax"
+    for path, model in ((rpo, "MLP"), (brax, "Brax-PPO")):
+        path.mkdir()
+        (path / "config.json").write_text(json.dumps({"task": "FingerSpin", "model": model}))
+    for steps, train_seconds in ((0, 0.0), (1000, 2.0), (2000, 4.0), (3000, 1.0)):
+        for seed in (0, 1):  # two seeds in one program: 2000 env steps per interval
+            common.append_metrics(rpo, {"seed": seed, "env_steps": steps, "eval_return_mean": 1.0,
+                                        "train_seconds": train_seconds, "wall_time": 60.0 + steps})
+    for steps, sps in ((0, 0.0), (500, 90.0), (1000, 300.0), (1500, 310.0)):
+        common.append_metrics(brax, {"seed": 0, "env_steps": steps, "eval_return_mean": 2.0,
+                                     "sps": sps, "wall_time": 10.0 + steps / 10})
+    rows = common.results_table([str(rpo), str(brax)]).splitlines()
+    # rpo: 1000, 500 and 2000 steps/s, median 1000, ended at 3060 s; brax: median of 90, 300, 310
+    assert rows[4] == "| Brax-PPO | 2.0 | 2.0 | 1 | 0.00M | 300 | 2m40s | not recorded |"
+    assert rows[5] == ("| MLP | 1.0 (1.0 - 1.0) | 1.0 (1.0 - 1.0) | 2 | 0.00M | 1,000 | 51m00s |"
                        " not recorded |")
 
 
@@ -279,10 +299,14 @@ def test_table_names_the_card_and_marks_the_paper_cells_without_a_run(tmp_path):
     _fake_run(tmp_path / "a", "SineKAN", 0, 0.0)
     metrics = tmp_path / "a" / "metrics.jsonl"
     metrics.write_text(metrics.read_text().replace('"seed": 0', '"seed": 0, "device": "H9"'))
-    rows = common.results_table([str(tmp_path / "a")], paper_grid=True).splitlines()[2:]
+    text = common.results_table([str(tmp_path / "a")], paper_grid=True)
+    tables = text.split("\n\n#### ")
+    assert [t.splitlines()[0].strip("# ") for t in tables] == [
+        "HumanoidStand", "HumanoidWalk", "HumanoidRun"]
+    rows = [r for r in text.splitlines() if r.startswith("| ") and r[2:5] not in ("mod", "---")]
     assert len(rows) == 16  # 3 tasks x (4 models + the MLP control) and Brax PPO on HumanoidWalk
-    assert rows[0] == "| HumanoidStand | KAN |" + " not run yet |" * 5
-    assert "| HumanoidWalk | SineKAN | 50.0 | 50.0 | 1 | 5.0M | H9 |" in rows
+    assert rows[0] == "| KAN |" + " not run yet |" * 7
+    assert "| SineKAN | 50.0 | 50.0 | 1 | 5.00M | not recorded | not recorded | H9 |" in rows
     assert sum("not run yet" in row for row in rows) == 15
 
 
