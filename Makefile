@@ -62,10 +62,10 @@ reproduce: install
 	  if [ -f $$dir/checkpoint.npz ]; then $(BIN)/python $$1 --resume $$dir || exit 1; \
 	  else $(BIN)/python "$$@" --task $$task --num-seeds 5 --run-dir $$dir || exit 1; fi; \
 	done; done
-	[ -f results/brax_ppo-walk/metrics.jsonl ] || \
-	  $(BIN)/python brax_ppo.py --task walk --run-dir results/brax_ppo-walk
-	$(BIN)/python common.py plot results/* -o docs/figure2.png
-	$(BIN)/python common.py table --paper-grid results/*
+	dir=results/brax_ppo-walk; grep -qs '"env_steps": 29491200,' $$dir/metrics.jsonl || \
+	  { rm -rf $$dir; $(BIN)/python brax_ppo.py --task walk --run-dir $$dir; }
+	$(BIN)/python common.py plot results/*-* -o docs/figure2.png
+	$(BIN)/python common.py table --paper-grid results/*-*
 
 # The CPU grid (README, "Results on a CPU"): the five models and Brax PPO on three small DM
 # Control tasks, 3 seeds each (one vmapped program per model and task; Brax PPO one program

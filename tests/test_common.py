@@ -4,6 +4,7 @@ import dataclasses
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import chex
 import jax
@@ -314,3 +315,12 @@ def test_table_without_runs_or_paper_grid_is_an_error():
     result = subprocess.run([sys.executable, str(common.__file__), "table"],
                             capture_output=True, text=True)
     assert result.returncode == 2 and "--paper-grid" in result.stderr
+
+
+def test_readme_shows_the_table_of_the_committed_cpu_grid():
+    root = Path(common.__file__).parent
+    runs = sorted(str(p) for p in (root / "results" / "cpu").iterdir())
+    assert len(runs) == 3 * (5 + 3)  # 3 tasks x (5 RPO models, Brax PPO's 3 one-seed runs)
+    table = common.results_table(runs)
+    assert table.count("| 3 | 0.31M |") == 3 * 6  # every cell: 3 seeds, the whole budget
+    assert table in (root / "README.md").read_text()
