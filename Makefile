@@ -72,13 +72,16 @@ reproduce: install
 # per seed), the paper's walk settings and --perturb update for every model, all at one env
 # count and step budget. Rerunning skips finished cells and resumes unfinished RPO ones from
 # their checkpoints; an unfinished Brax PPO cell restarts (Brax cannot resume). Compiled
-# programs are cached in .jax_cache, so Brax PPO's three seeds compile once.
+# programs are cached in .jax_cache, which shortens Brax PPO's later seeds. CPU_STEPS must be
+# a whole number of CPU_EVAL and of Brax PPO's eval interval (307,200 steps at 64 envs).
 CPU_RESULTS ?= results/cpu
 CPU_TASKS ?= WalkerWalk CartpoleSwingup PointMass
 CPU_ENVS ?= 64
 CPU_STEPS ?= 307200
+CPU_EVAL ?= 61440
+CPU_FIGURE ?= docs/cpu_grid.png
 CPU_RPO = --perturb update --num-seeds 3 --num-envs $(CPU_ENVS) --num-eval-envs 16 \
-  --total-steps $(CPU_STEPS) --eval-every 61440
+  --total-steps $(CPU_STEPS) --eval-every $(CPU_EVAL)
 CPU_MODELS = "trukan-fixed rpo_trukan.py" "trukan-learnable rpo_trukan.py --learnable-knots" \
        "kan rpo_kan.py" "sinekan rpo_sinekan.py" "mlp rpo_mlp.py"
 CPU_DONE = grep -qs '"env_steps": $(CPU_STEPS),' $$dir/metrics.jsonl
@@ -95,7 +98,7 @@ reproduce-cpu: install
 	  elif [ -f $$dir/checkpoint.npz ]; then $(BIN)/python $$1 --resume $$dir || exit 1; \
 	  else rm -rf $$dir; $(BIN)/python "$$@" --task $$task $(CPU_RPO) --run-dir $$dir || exit 1; fi; \
 	done; done
-	$(BIN)/python common.py plot $(CPU_RESULTS)/* -o docs/cpu_grid.png
+	$(BIN)/python common.py plot $(CPU_RESULTS)/* -o $(CPU_FIGURE)
 	$(BIN)/python common.py table $(CPU_RESULTS)/*
 
 clean:
