@@ -56,14 +56,16 @@ bench: install
 # its own within the paper's 32M (one sitting, no resume).
 GRID = "trukan-fixed rpo_trukan.py" "trukan-learnable rpo_trukan.py --learnable-knots" \
        "kan rpo_kan.py" "sinekan rpo_sinekan.py" "mlp rpo_mlp.py"
+BRAX_STEPS := 29491200
 reproduce: install
 	for task in walk stand run; do for model in $(GRID); do \
 	  set -- $$model; dir=results/$$1-$$task; shift; \
 	  if [ -f $$dir/checkpoint.npz ]; then $(BIN)/python $$1 --resume $$dir || exit 1; \
 	  else $(BIN)/python "$$@" --task $$task --num-seeds 5 --run-dir $$dir || exit 1; fi; \
 	done; done
-	dir=results/brax_ppo-walk; grep -qs '"env_steps": 29491200,' $$dir/metrics.jsonl || \
-	  { rm -rf $$dir; $(BIN)/python brax_ppo.py --task walk --run-dir $$dir; }
+	dir=results/brax_ppo-walk; grep -qs '"env_steps": $(BRAX_STEPS),' $$dir/metrics.jsonl || \
+	  { rm -rf $$dir; $(BIN)/python brax_ppo.py --task walk --total-steps $(BRAX_STEPS) \
+	    --run-dir $$dir; }
 	$(BIN)/python common.py plot results/*-* -o docs/figure2.png
 	$(BIN)/python common.py table --paper-grid results/*-*
 

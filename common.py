@@ -993,7 +993,7 @@ def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
                 lines.append(f"| {model} |{' not run yet |' * 7}")
                 continue
             seeds = curves[(task, model)]
-            steps, mean, _, _ = aggregate(seeds)
+            steps = aggregate(seeds)[0]
             last = [returns[len(steps) - 1] for _, returns in seeds]
             peak = [returns[:len(steps)].max() for _, returns in seeds]
             lines.append(f"| {model} | {_mean_and_range(last)} | {_mean_and_range(peak)} | "
@@ -1012,7 +1012,7 @@ def _mean_and_range(values: list[float]) -> str:
 
 def _train_rate(runs_of_key: list[list[dict]]) -> str:
     """Median over eval intervals of env steps per training second (all seeds a program
-    trains together; Brax PPO's own training/sps, one seed per program)."""
+    trains together; for Brax PPO, one seed per program, the rate brax_ppo.py logs)."""
     rates = []
     for run in runs_of_key:
         seeds = len({r["seed"] for r in run})
