@@ -139,9 +139,51 @@ def sine_phases(fan_in: int, grid: int) -> jax.Array:
     return (g / (grid + 1) + jnp.pi * i / max(fan_in - 1, 1)) * scale
 
 
+# sin t = sin r for r = t - 2 pi round(t / 2 pi) in [-pi, pi]; 2 pi in two parts, the first
+# exact in 8 bits, so that k * TWO_PI_HI is exact and r keeps float32 accuracy for |t| < 1e4.
+PI = float(jnp.pi)
+TWO_PI_HI, TWO_PI_LO = 6.28125, 2 * PI - 6.28125
+SINE_TAYLOR = (1, -1 / 6, 1 / 120, -1 / 5040, 1 / 362880, -1 / 39916800)  # (-1)^n / (2n+1)!
+
+
+def reduced_angle(t: jax.Array) -> jax.Array:
+    k = jnp.floor(t * (0.5 / PI) + 0.5)
+    return t - k * TWO_PI_HI - k * TWO_PI_LO
+
+
+def sine_of_reduced(r: jax.Array) -> jax.Array:
+    """sin r for r in [-3 pi/2, 3 pi/2]: folded into [-pi/2, pi/2] (sin r = sin(pi - r)), then
+    the Taylor polynomial to r^11, whose truncation error is (pi/2)^13 / 13! = 6e-8."""
+    r = jnp.where(r > PI / 2, PI - r, jnp.where(r < -PI / 2, -PI - r, r))
+    r = jnp.clip(r, -PI / 2, PI / 2)  # a no-op while float32 holds t's phase (|t| < 1e7)
+    r2 = r * r
+    poly = SINE_TAYLOR[-1]
+    for c in SINE_TAYLOR[-2::-1]:
+        poly = poly * r2 + c
+    return r * poly
+
+
+@jax.custom_jvp
+def sine(t: jax.Array) -> jax.Array:
+    """sin t from elementwise arithmetic, within 3e-7 of sin (its derivative of cos) for
+    |t| <= 100 (test_baselines): XLA's CPU sin is not vectorised, this is (README, "Network
+    cost on the CPU")."""
+    return sine_of_reduced(reduced_angle(t))
+
+
+@sine.defjvp
+def sine_jvp(primals, tangents):
+    """d sin t = cos t dt, with cos t = sin(r + pi/2) on the same reduced angle r."""
+    r = reduced_angle(primals[0])
+    return sine_of_reduced(r), sine_of_reduced(r + PI / 2) * tangents[0]
+
+
 def sinekan_basis(x: jax.Array, freq: jax.Array, phases: jax.Array) -> jax.Array:
-    """x (B, I), freq (G,), phases (I, G) -> sin(w_g x_i + p_ig), shape (B, I, G)."""
-    return jnp.sin(x[..., None] * freq + phases)
+    """x (B, I), freq (G,), phases (I, G) -> sin(w_g x_i + p_ig), shape (B, I, G). The w_g x_i
+    are a (B I, 1) @ (1, G) matmul so that their gradients are matmuls: as a broadcast, the
+    frequencies' gradient was a reduction over B and I, slow on the CPU (README)."""
+    theta = (x.reshape(-1, 1) @ freq[None]).reshape(*x.shape, -1)
+    return sine(theta + phases)
 
 
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:

@@ -89,6 +89,36 @@ def test_sinekan_forward_matches_a_direct_numpy_evaluation():
     np.testing.assert_allclose(later["bias"], 1 / 3)
 
 
+def test_sinekan_sine_and_its_derivative_match_numpy_sin_and_cos():
+    t = np.linspace(-100, 100, 400_001).astype(np.float32)
+    exact = t.astype(np.float64)
+    value = np.asarray(jax.jit(rpo_sinekan.sine)(jnp.asarray(t)))
+    slope = np.asarray(jax.jit(jax.vmap(jax.grad(rpo_sinekan.sine)))(jnp.asarray(t)))
+    assert np.abs(value - np.sin(exact)).max() < 3e-7
+    assert np.abs(slope - np.cos(exact)).max() < 3e-7
+    huge = jnp.asarray([-1e30, -3e7, 3e7, 1e30], jnp.float32)
+    assert float(jnp.abs(rpo_sinekan.sine(huge)).max()) <= 1.0
+
+
+def test_sinekan_gradients_match_a_jnp_sin_layer():
+    """The frequencies' and inputs' gradients through the matmul-and-sine basis are those of
+    the plain broadcast with jnp.sin."""
+    cfg = SINE_CFG
+    layer = rpo_sinekan.init_layer(jax.random.PRNGKey(4), 7, 5, cfg, first=True)
+    x = jax.random.normal(jax.random.PRNGKey(5), (16, 7))
+    phases = rpo_sinekan.sine_phases(7, cfg.grid)
+
+    def plain(layer, x):
+        basis = jnp.sin(x[..., None] * layer["freq"] + phases)
+        return jnp.einsum("big,iog->bo", basis, layer["amplitude"]) + layer["bias"]
+
+    def loss(apply):
+        return jax.grad(lambda layer, x: (jnp.tanh(apply(layer, x)) ** 2).sum(), (0, 1))
+
+    got = loss(lambda layer, x: rpo_sinekan.apply_layer(layer, x, cfg))(layer, x)
+    chex.assert_trees_all_close(got, loss(plain)(layer, x), rtol=1e-5, atol=1e-6)
+
+
 def test_baselines_default_to_the_papers_grid_5_without_layer_norm():
     for cfg in (KAN_CFG, SINE_CFG):
         assert cfg.grid == 5 and not cfg.layer_norm
