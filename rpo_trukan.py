@@ -144,22 +144,20 @@ def fixed_knots(cfg: Config) -> jax.Array:
 
 
 def knots_from_logits(logits: jax.Array, cfg: Config) -> jax.Array:
-    """(..., K+1) logits -> (..., K) knots, strictly increasing inside (lo, hi).
-
-    The K+1 softmax weights are positive gaps summing to 1, so the first K partial sums lie
-    strictly inside (0, 1) in increasing order; equal logits give exactly fixed_knots.
-    """
+    """(..., K+1) logits -> (..., K) knots, strictly increasing inside (lo, hi): the K+1
+    softmax weights are positive gaps summing to 1, so the first K partial sums lie strictly
+    inside (0, 1) in increasing order; equal logits give exactly fixed_knots."""
     gaps = jax.nn.softmax(logits, axis=-1)
     return cfg.knot_low + (cfg.knot_high - cfg.knot_low) * jnp.cumsum(gaps, axis=-1)[..., :-1]
 
 
-def power_terms(x: jax.Array, order: int) -> jax.Array:
-    """x (...) -> (..., k+1): x^0..x^k by repeated products (x ** arange(k+1), an array of
-    exponents, lowers to exp and log and costs 3x the forward pass)."""
+def powers_of(x: jax.Array, order: int) -> list[jax.Array]:
+    """[x^0, .., x^k] by repeated products (x ** arange(k+1), an array of exponents, lowers to
+    exp and log and costs 3x the forward pass)."""
     terms = [jnp.ones_like(x)]
     for _ in range(order):
         terms.append(terms[-1] * x)
-    return jnp.stack(terms, axis=-1)
+    return terms
 
 
 def truncated_terms(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
@@ -172,9 +170,16 @@ def trukan_basis(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
     """x (B, I), knots (I, K) or (I, O, K) -> [x^0..x^k, relu(x - t_j)^k] per edge,
     (B, I, k+1+K) or (B, I, O, k+1+K)."""
     truncated = truncated_terms(x, knots, order)
-    powers = power_terms(x[:, :, None] if knots.ndim == 3 else x, order)
+    powers = jnp.stack(powers_of(x[:, :, None] if knots.ndim == 3 else x, order), axis=-1)
     powers = jnp.broadcast_to(powers, truncated.shape[:-1] + powers.shape[-1:])
     return jnp.concatenate([powers, truncated], axis=-1)
+
+
+def shared_basis_by_term(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
+    """x (B, I), knots (I, K) -> trukan_basis's terms stacked (B, k+1+K, I): with the inputs
+    innermost they and their gradient vectorise on the CPU (README, "Network cost on the CPU")."""
+    truncated = [jax.nn.relu(x - knots[:, j]) ** order for j in range(knots.shape[1])]
+    return jnp.stack(powers_of(x, order) + truncated, axis=1)
 
 
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
@@ -185,14 +190,10 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
 
 def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config) -> dict:
     """Coefficients ~ N(0, 1e-2^2) and zero bias, as the TruKAN reference code."""
-    num_basis = cfg.order + 1 + cfg.num_knots
-    layer = {
-        "coef": 1e-2 * jax.random.normal(key, (fan_in, fan_out, num_basis)),
-        "bias": jnp.zeros(fan_out),
-    }
+    shape = (fan_in, fan_out, cfg.order + 1 + cfg.num_knots)
+    layer = {"coef": 1e-2 * jax.random.normal(key, shape), "bias": jnp.zeros(fan_out)}
     if cfg.layer_norm:
-        layer["ln_scale"] = jnp.ones(fan_in)
-        layer["ln_bias"] = jnp.zeros(fan_in)
+        layer.update(ln_scale=jnp.ones(fan_in), ln_bias=jnp.zeros(fan_in))
     if cfg.learnable_knots:
         edges = (fan_in,) if cfg.knots == "shared" else (fan_in, fan_out)
         layer["knot_logits"] = jnp.zeros(edges + (cfg.num_knots + 1,))
@@ -212,11 +213,11 @@ def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
     if cfg.layer_norm:
         x = layer_norm(x, layer["ln_scale"], layer["ln_bias"])
     knots, k = layer_knots(layer, cfg), cfg.order
-    if knots.ndim == 2:  # shared knots: one (B, I, k+1+K) basis, one contraction
-        return jnp.einsum("bif,iof->bo", trukan_basis(x, knots, k), layer["coef"]) + layer["bias"]
-    # Per-output knots: x^0..x^k are the same for every output, so only the truncated terms
-    # are built per edge (B, I, O, K); the powers stay (B, I, k+1).
-    powers = jnp.einsum("bid,iod->bo", power_terms(x, k), layer["coef"][..., :k + 1])
+    if knots.ndim == 2:  # shared knots: one (B, (k+1+K) I) @ ((k+1+K) I, O) matmul
+        coef = layer["coef"].transpose(2, 0, 1).reshape(-1, layer["coef"].shape[1])
+        return shared_basis_by_term(x, knots, k).reshape(x.shape[0], -1) @ coef + layer["bias"]
+    # Per-output knots: only the truncated terms are per edge (B, I, O, K), the powers (B, I, k+1)
+    powers = jnp.einsum("bid,iod->bo", jnp.stack(powers_of(x, k), -1), layer["coef"][..., :k + 1])
     truncated = jnp.einsum("biok,iok->bo", truncated_terms(x, knots, k), layer["coef"][..., k + 1:])
     return powers + truncated + layer["bias"]
 
