@@ -3,6 +3,7 @@
     python bench.py                      # GPU size: HumanoidWalk, 4096 envs
     python bench.py --tiny               # CPU smoke size
     python bench.py --trainers --brax    # also time the four trainers and Brax PPO
+    python bench.py --profile            # also where the actors' time goes
 
 Prints one table and writes it as JSON (--out).
 """
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import importlib.util
 import json
 import statistics
 import sys
@@ -95,47 +97,97 @@ NETWORKS = {**{name: MODELS[name] for name in ("TruKAN-Fixed", "TruKAN-Learnable
             "TruKAN per-output": (rpo_trukan, {"learnable_knots": True, "knots": "per-output"})}
 
 
+def actor(module, overrides: dict, out: int = 42, hidden: int | None = None):
+    """(params, apply, info) of `module`'s network from 67 obs to `out` outputs, its width
+    chosen for the policy budget unless given; info counts weights and, on top, knots."""
+    cfg = dataclasses.replace(module.Config(task="walk"), **overrides).resolved()
+    params = module.init_network(jax.random.PRNGKey(1), 67, out,
+                                 hidden or module.choose_hidden(67, 21, cfg), cfg)
+    weights = common.count_params(params, module.KNOT_LEAVES)
+    info = {"params": weights, "knot_params": common.count_params(params) - weights}
+    return params, functools.partial(module.apply_network, cfg=cfg), info
+
+
+def loss_gradient(apply):
+    return jax.grad(lambda params, x: (apply(params, x) ** 2).mean())
+
+
 def network_cost(batch: int, repeats: int) -> dict:
     """Forward + backward of every KAN actor (67 obs -> 42 outputs) and of rpo_mlp's tanh MLP at
-    the policy and value budgets (-> 42 and -> 1) on one batch, in ms.
-
-    A noisy machine drifts, so the networks take turns within every repeat (round robin, in
-    a new random order each round) and each is reported by its median and 10-90% range, and by the median over repeats of its
-    time divided by the policy-budget MLP's time in the same repeat."""
-    x = jax.random.normal(jax.random.PRNGKey(0), (batch, 67))
+    the policy and value budgets (-> 42 and -> 1) on one batch, in ms, against the first MLP."""
     nets = {}
-    for name, (module, overrides) in NETWORKS.items():
-        cfg = dataclasses.replace(module.Config(task="walk"), **overrides).resolved()
-        params = module.init_network(jax.random.PRNGKey(1), 67, 42,
-                                     module.choose_hidden(67, 21, cfg), cfg)
-        weights = common.count_params(params, module.KNOT_LEAVES)  # knots come on top
-        nets[name] = (params, functools.partial(module.apply_network, cfg=cfg),
-                      {"params": weights, "knot_params": common.count_params(params) - weights})
-    mlp_cfg = rpo_mlp.Config(task="walk").resolved()
-    for budget, out in ((nets["TruKAN-Fixed"][2]["params"], 42), (38_000, 1)):
+    kans = {name: actor(module, overrides) for name, (module, overrides) in NETWORKS.items()}
+    for budget, out in ((kans["TruKAN-Fixed"][2]["params"], 42), (38_000, 1)):
         h = mlp_width(budget, 67, out)
-        params = rpo_mlp.init_network(jax.random.PRNGKey(1), 67, out, h, mlp_cfg)
-        nets[f"MLP h={h} ->{out}"] = (params, functools.partial(rpo_mlp.apply_network, cfg=mlp_cfg),
-                                      {"params": common.count_params(params)})
-    mlp = next(name for name in nets if name.startswith("MLP"))
-    compiled = {name: jax.jit(jax.grad(lambda p, x, f=apply: (f(p, x) ** 2).mean())
-                              ).lower(params, x).compile()
-                for name, (params, apply, _) in nets.items()}
-    seconds = {name: [] for name in nets}
+        params, apply, info = actor(rpo_mlp, {}, out, h)
+        nets[f"MLP h={h} ->{out}"] = (params, apply, {"params": info["params"]})
+    nets = {**kans, **nets}  # the table's order; the policy-budget MLP stays the yardstick
+    return interleaved_ms({name: (loss_gradient(apply), params)
+                           for name, (params, apply, _) in nets.items()},
+                          batch, repeats, {name: info for name, (_, _, info) in nets.items()},
+                          yardstick=next(name for name in nets if name.startswith("MLP")))
+
+
+def interleaved_ms(fns: dict, batch: int, repeats: int, info: dict, yardstick: str) -> dict:
+    """name -> (fn, params), each fn(params, x) on one batch x: compiled, then timed in turns
+    within every repeat (round robin, in a new random order each round), so that the drift of
+    a noisy machine hits all alike. Each gets its median ms, 10-90% range, and the median
+    over repeats of its time over the yardstick's time in the same repeat (x_mlp)."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (batch, 67))
+    compiled = {name: jax.jit(fn).lower(params, x).compile() for name, (fn, params) in fns.items()}
+    seconds = {name: [] for name in fns}
     order = np.random.default_rng(0)
     for _ in range(repeats + 1):  # the first round warms up and is dropped
         for name in order.permutation(list(compiled)):  # no network always follows another
             start = time.perf_counter()
-            jax.block_until_ready(compiled[name](nets[name][0], x))
+            jax.block_until_ready(compiled[name](fns[name][1], x))
             seconds[name].append(time.perf_counter() - start)
+    reference = np.array(seconds[yardstick][1:])
     results = {}
     for name, times in seconds.items():
         ms = 1e3 * np.array(times[1:])
-        ratio = ms / (1e3 * np.array(seconds[mlp][1:]))
         results[name] = {"ms": float(np.median(ms)), "ms_p10": float(np.percentile(ms, 10)),
-                         "ms_p90": float(np.percentile(ms, 90)), "x_mlp": float(np.median(ratio)),
-                         **nets[name][2]}
+                         "ms_p90": float(np.percentile(ms, 90)),
+                         "x_mlp": float(np.median(ms / (1e3 * reference))), **info.get(name, {})}
     return results
+
+
+def module_copy(module, tag: str):
+    """A second import of `module`, whose functions can be replaced without touching it."""
+    spec = importlib.util.spec_from_file_location(f"{module.__name__}_{tag}", module.__file__)
+    copy = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = copy  # dataclasses look their module up
+    spec.loader.exec_module(copy)
+    return copy
+
+
+def network_profile(batch: int, repeats: int) -> dict:
+    """Where the actors' time goes, in one interleaved loop against the policy-budget MLP: each
+    actor's forward pass alone and forward + backward, and forward + backward with one piece
+    replaced on a copy of its module: SineKAN with XLA's sin (jnp.sin), with its sine replaced
+    by its argument, with its frequencies' gradient stopped; TruKAN-Fixed with its basis
+    replaced by its input repeated (what is left is the LayerNorm and the matmuls)."""
+    with_sin, without_sine, fixed_freq, no_basis = (
+        module_copy(module, tag) for module, tag in ((rpo_sinekan, "sin"), (rpo_sinekan, "arg"),
+                                                     (rpo_sinekan, "freq"), (rpo_trukan, "x")))
+    with_sin.sine, without_sine.sine = jnp.sin, lambda t: t
+    fixed_freq.sinekan_basis = lambda x, freq, phases: rpo_sinekan.sinekan_basis(
+        x, jax.lax.stop_gradient(freq), phases)
+    no_basis.shared_basis_by_term = lambda x, knots, order: jnp.repeat(
+        x[:, None], order + 1 + knots.shape[1], axis=1)
+    nets = {"MLP h=180 ->42": actor(rpo_mlp, {}, 42, 180)}
+    nets.update({name: actor(module, overrides) for name, (module, overrides) in MODELS.items()
+                 if name != "MLP"})
+    fns = {}
+    for name, (params, apply, _) in nets.items():
+        fns[name] = (loss_gradient(apply), params)
+        fns[f"{name}, forward only"] = (apply, params)
+    for name, module in (("SineKAN, jnp.sin", with_sin), ("SineKAN, sine -> argument", without_sine),
+                         ("SineKAN, frequencies' gradient stopped", fixed_freq),
+                         ("TruKAN-Fixed, basis -> x repeated", no_basis)):
+        params, apply, _ = actor(module, {})
+        fns[name] = (loss_gradient(apply), params)
+    return interleaved_ms(fns, batch, repeats, {}, yardstick="MLP h=180 ->42")
 
 
 def trainer_throughput(name: str, task: str, num_envs: int, unroll: int) -> dict:
@@ -224,6 +276,9 @@ def print_table(report: dict) -> None:
             cells += [f"{net['ms']:>8.2f}", f"{spread:>16}", f"{net['x_mlp']:>7.2f}",
                       f"{net['params']:>8,}"]
         print("".join(cells))
+    for name, net in report.get("profile", {}).items():
+        spread = f"({net['ms_p10']:.1f}-{net['ms_p90']:.1f})"
+        print(f"{'profile: ' + name:<58}{net['ms']:>8.2f}{spread:>16}{net['x_mlp']:>7.2f}")
     if "reset_cost" in report:
         cost = report["reset_cost"]
         print(f"one batched reset {cost['reset_ms']:.2f} ms = {cost['reset_in_steps']:.1f} "
@@ -257,6 +312,8 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--trainers", action="store_true", help="also time the four trainers")
     parser.add_argument("--brax", action="store_true", help="also time Playground's Brax PPO")
+    parser.add_argument("--profile", action="store_true",
+                        help="also time the actors' forward passes and pieces (network_profile)")
     parser.add_argument("--tiny", action="store_true", help="CPU smoke size (8 envs, batch 256)")
     parser.add_argument("--env-only", action="store_true",
                         help="only the env sections: reset cost, staggered and lockstep env-only")
@@ -275,6 +332,8 @@ def main(argv=None) -> int:
     }
     if not args.env_only:
         sections["network"] = lambda: network_cost(args.net_batch, args.repeats)
+    if args.profile:
+        sections["profile"] = lambda: network_profile(args.net_batch, args.repeats)
     trainers = {f"trainers/{name}": functools.partial(
         trainer_throughput, name, args.task, args.num_envs, args.unroll) for name in MODELS}
     if args.trainers:  # TruKAN-Fixed against Brax PPO first
