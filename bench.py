@@ -165,16 +165,16 @@ def network_profile(batch: int, repeats: int) -> dict:
     """Where the actors' time goes, in one interleaved loop against the policy-budget MLP: each
     actor's forward pass alone and forward + backward, and forward + backward with one piece
     replaced on a copy of its module: SineKAN with XLA's sin (jnp.sin), with its sine replaced
-    by its argument, with its frequencies' gradient stopped; TruKAN-Fixed with its basis
-    replaced by its input repeated (what is left is the LayerNorm and the matmuls)."""
-    with_sin, without_sine, fixed_freq, no_basis = (
+    by its argument, with its frequencies' gradient stopped; TruKAN-Fixed without LayerNorm,
+    and with its basis built in the layout (B, I, k+1+K) and transposed."""
+    with_sin, without_sine, fixed_freq, edge_major = (
         module_copy(module, tag) for module, tag in ((rpo_sinekan, "sin"), (rpo_sinekan, "arg"),
-                                                     (rpo_sinekan, "freq"), (rpo_trukan, "x")))
+                                                     (rpo_sinekan, "freq"), (rpo_trukan, "bif")))
     with_sin.sine, without_sine.sine = jnp.sin, lambda t: t
     fixed_freq.sinekan_basis = lambda x, freq, phases: rpo_sinekan.sinekan_basis(
         x, jax.lax.stop_gradient(freq), phases)
-    no_basis.shared_basis_by_term = lambda x, knots, order: jnp.repeat(
-        x[:, None], order + 1 + knots.shape[1], axis=1)
+    edge_major.shared_basis_by_term = lambda x, knots, order: rpo_trukan.trukan_basis(
+        x, knots, order).transpose(0, 2, 1)
     nets = {"MLP h=180 ->42": actor(rpo_mlp, {}, 42, 180)}
     nets.update({name: actor(module, overrides) for name, (module, overrides) in MODELS.items()
                  if name != "MLP"})
@@ -182,10 +182,12 @@ def network_profile(batch: int, repeats: int) -> dict:
     for name, (params, apply, _) in nets.items():
         fns[name] = (loss_gradient(apply), params)
         fns[f"{name}, forward only"] = (apply, params)
-    for name, module in (("SineKAN, jnp.sin", with_sin), ("SineKAN, sine -> argument", without_sine),
-                         ("SineKAN, frequencies' gradient stopped", fixed_freq),
-                         ("TruKAN-Fixed, basis -> x repeated", no_basis)):
-        params, apply, _ = actor(module, {})
+    for name, module, overrides in (
+            ("SineKAN, jnp.sin", with_sin, {}), ("SineKAN, sine -> argument", without_sine, {}),
+            ("SineKAN, frequencies' gradient stopped", fixed_freq, {}),
+            ("TruKAN-Fixed, no LayerNorm", rpo_trukan, {"layer_norm": False}),
+            ("TruKAN-Fixed, basis (B, I, k+1+K) transposed", edge_major, {})):
+        params, apply, _ = actor(module, overrides)
         fns[name] = (loss_gradient(apply), params)
     return interleaved_ms(fns, batch, repeats, {}, yardstick="MLP h=180 ->42")
 

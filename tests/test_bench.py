@@ -21,7 +21,7 @@ def test_bench_tiny_writes_every_section(tmp_path, capsys):
     for row in report["network"].values():
         assert row["ms_p10"] <= row["ms"] <= row["ms_p90"]
     profile = report["profile"]
-    assert {"SineKAN, forward only", "SineKAN, jnp.sin", "TruKAN-Fixed, basis -> x repeated",
+    assert {"SineKAN, forward only", "SineKAN, jnp.sin", "TruKAN-Fixed, no LayerNorm",
             "KAN, forward only"} <= set(profile) and profile["MLP h=180 ->42"]["x_mlp"] == 1.0
     assert bench.rpo_sinekan.sine is not jax.numpy.sin  # the profile's variants are copies
     table = capsys.readouterr().out
