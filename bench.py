@@ -334,7 +334,7 @@ def main(argv=None) -> int:
     }
     if not args.env_only:
         sections["network"] = lambda: network_cost(args.net_batch, args.repeats)
-    if args.profile:
+    if args.profile and not args.env_only:
         sections["profile"] = lambda: network_profile(args.net_batch, args.repeats)
     trainers = {f"trainers/{name}": functools.partial(
         trainer_throughput, name, args.task, args.num_envs, args.unroll) for name in MODELS}
