@@ -174,7 +174,10 @@ def test_each_seed_of_a_multi_seed_run_equals_its_single_seed_run(three_seeds, t
     assert [(r["seed"], r["env_steps"]) for r in records] == [
         (s, step) for step in (0, 4096, 8192) for s in (0, 1, 2)]
     assert R.main(TWO_CHUNKS + ["--seed", "1", "--run-dir", str(tmp_path / "one")]) == 0
-    _same([r for r in records if r["seed"] == 1], _records(tmp_path / "one"))
+    # vmap's batched matmuls sum in another order than the single-seed program's, and RL
+    # feedback grows the difference (measured at b8a74f5: 4e-4 relative on an eval return of
+    # 0.0035 after two chunks, 2e-5 on the value loss); a seed mix-up is a different run.
+    _same([r for r in records if r["seed"] == 1], _records(tmp_path / "one"), rtol=2e-3)
     assert records[0]["eval_return_mean"] != records[1]["eval_return_mean"], "seeds must differ"
 
 
