@@ -160,26 +160,27 @@ def powers_of(x: jax.Array, order: int) -> list[jax.Array]:
     return terms
 
 
+def shared_basis_by_term(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
+    """x (B, I), knots (I, K) -> [x^0..x^k, relu(x - t_j)^k] stacked (B, k+1+K, I): with the
+    inputs innermost they and their gradient vectorise on the CPU (README, "Network cost")."""
+    truncated = [jax.nn.relu(x - knots[:, j]) ** order for j in range(knots.shape[1])]
+    return jnp.stack(powers_of(x, order) + truncated, axis=1)
+
+
 def truncated_terms(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
-    """x (B, I), knots (I, K) or (I, O, K) -> relu(x - t_j)^k, (B, I, K) or (B, I, O, K)."""
-    x = x[:, :, None] if knots.ndim == 2 else x[:, :, None, None]
-    return jax.nn.relu(x - knots) ** order  # an int exponent: multiplications
+    """Per-output knots: x (B, I), knots (I, O, K) -> relu(x - t_j)^k, (B, I, O, K)."""
+    return jax.nn.relu(x[:, :, None, None] - knots) ** order  # an int exponent: multiplications
 
 
 def trukan_basis(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
     """x (B, I), knots (I, K) or (I, O, K) -> [x^0..x^k, relu(x - t_j)^k] per edge,
     (B, I, k+1+K) or (B, I, O, k+1+K)."""
+    if knots.ndim == 2:
+        return shared_basis_by_term(x, knots, order).swapaxes(1, 2)
     truncated = truncated_terms(x, knots, order)
-    powers = jnp.stack(powers_of(x[:, :, None] if knots.ndim == 3 else x, order), axis=-1)
+    powers = jnp.stack(powers_of(x[:, :, None], order), axis=-1)
     powers = jnp.broadcast_to(powers, truncated.shape[:-1] + powers.shape[-1:])
     return jnp.concatenate([powers, truncated], axis=-1)
-
-
-def shared_basis_by_term(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
-    """x (B, I), knots (I, K) -> trukan_basis's terms stacked (B, k+1+K, I): with the inputs
-    innermost they and their gradient vectorise on the CPU (README, "Network cost on the CPU")."""
-    truncated = [jax.nn.relu(x - knots[:, j]) ** order for j in range(knots.shape[1])]
-    return jnp.stack(powers_of(x, order) + truncated, axis=1)
 
 
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
