@@ -384,11 +384,12 @@ def plain(value: Any) -> Any:
 
 
 class Progress:
-    """Console lines with percent done, env steps, steps/s, ETA and eval return."""
+    """Console lines with percent done, env steps per seed, steps/s, ETA and eval return."""
 
-    def __init__(self, total_steps: int, start_step: int = 0):
-        self.total_steps = total_steps
+    def __init__(self, total_steps: int, start_step: int = 0, num_seeds: int = 1):
+        self.total_steps = total_steps  # per seed, as every step count here
         self.start_step = start_step
+        self.num_seeds = num_seeds
         self.start_time = time.time()
 
     def line(self, env_steps: int, records: list[dict]) -> str:
@@ -396,18 +397,22 @@ class Progress:
         evaluation episodes; with several it is the spread of the seeds' mean returns."""
         sps = self.sps(env_steps)
         # no steps yet (the step-0 eval, Brax PPO's first eval): no rate, no ETA
-        eta = format_seconds((self.total_steps - env_steps) / sps) if sps > 0 else "?"
+        eta = format_seconds((self.total_steps - env_steps) * self.num_seeds / sps) if sps > 0 else "?"
         pct = 100.0 * env_steps / self.total_steps
         returns = np.array([r["eval_return_mean"] for r in records])
         if len(records) == 1:
             spread = f"± {records[0].get('eval_return_std', 0.0):.2f} over episodes"
         else:
             spread = f"± {returns.std():.2f} over {len(records)} seeds"
-        return (f"[{pct:5.1f}%] steps {env_steps:>12,} | {sps:>9,.0f} SPS | "
-                f"ETA {eta} | eval return {returns.mean():8.2f} {spread}")
+        steps, rate = f"steps {env_steps:>12,}", f"{sps:>9,.0f} SPS"
+        if self.num_seeds > 1:
+            steps, rate = steps + " per seed", rate + f" over {self.num_seeds} seeds"
+        return f"[{pct:5.1f}%] {steps} | {rate} | ETA {eta} | eval return {returns.mean():8.2f} {spread}"
 
     def sps(self, env_steps: int) -> float:
-        return (env_steps - self.start_step) / max(time.time() - self.start_time, 1e-9)
+        """Env steps per second, summed over the seeds, since the start (or the resume)."""
+        done = (env_steps - self.start_step) * self.num_seeds
+        return done / max(time.time() - self.start_time, 1e-9)
 
 
 def format_seconds(seconds: float) -> str:
@@ -801,8 +806,7 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
     compile_seconds = time.time() - start
     log(f"compiled in {compile_seconds:.1f}s")
 
-    progress = Progress(total * cfg.num_seeds,
-                        start_step=done_chunks * steps_per_chunk * cfg.num_seeds)
+    progress = Progress(total, done_chunks * steps_per_chunk, cfg.num_seeds)
 
     latest = {}  # the last evaluation's recorded episodes and state, for edges.png
 
@@ -815,7 +819,7 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
         timing = {"train_seconds": train_seconds, "eval_seconds": time.time() - eval_start}
         host_runner = latest["runner"] = fetch(resume_state(runner))  # what a checkpoint keeps
         check_finite(metrics, host_runner, env_steps, run_dir)
-        sps = progress.sps(env_steps * cfg.num_seeds)
+        sps = progress.sps(env_steps)
         records = [{"seed": seed, "env_steps": env_steps, "wall_time": time.time() - start,
                     "sps": sps, "compile_seconds": compile_seconds, **timing,
                     "learning_rate": cfg.learning_rate, "device": jax.devices()[0].device_kind,
@@ -828,7 +832,7 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
                              "config": dataclasses.asdict(cfg), "metrics": history})
             for record in records:
                 append_metrics(run_dir, record)
-        log(progress.line(env_steps * cfg.num_seeds, records), flush=True)
+        log(progress.line(env_steps, records), flush=True)
         if cfg.num_seeds > 1:
             for record in records:
                 log(f"    seed {record['seed']}: eval return {record['eval_return_mean']:.2f}"
@@ -861,12 +865,12 @@ def run_main(config_cls: type, make_train: Callable[[Any], Any], description: st
     `error:` line for bad input, a refused resume or a non-finite run."""
     cfg, given, resume, distributed = parse_args(config_cls, argv, description)
     try:
+        if cfg.run_dir and not resume:  # before the envs are built; with --distributed every
+            refuse_existing_run_dir(cfg.run_dir)  # host refuses, not process 0 alone
         if distributed:
             if not (resume or cfg.run_dir):  # a default name holds each host's own clock
                 raise ValueError("--distributed needs --run-dir (or --resume) on a filesystem "
                                  "that every host sees")
-            if not resume:  # every host refuses, not process 0 alone (the others would hang)
-                refuse_existing_run_dir(cfg.run_dir)
             init_distributed()
         saved_model = None
         if resume:

@@ -10,14 +10,66 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # Many tests (and the subprocesses of the resume, sharding and multi-host tests) compile the
 # same programs: a persistent compilation cache for the session lets them compile once.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
-                      tempfile.mkdtemp(prefix="trukan-jax-cache-"))
+# With pytest-xdist the workers share one cache (one directory per test run).
+RUN_ID = os.environ.get("PYTEST_XDIST_TESTRUNUID", str(os.getpid()))
+CACHE = Path(tempfile.gettempdir()) / f"trukan-jax-cache-{RUN_ID}"
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(CACHE))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+# The suite compiles many small MJX programs and runs each briefly: LLVM's cheap pipeline
+# compiles them about a third faster (measured on the 2-core CPU: 488 s -> 360 s for the four
+# end-to-end tests). Float semantics are unchanged (no fast-math either way); the subprocess
+# tests inherit the flags, so both sides of each comparison compile alike.
+FAST_COMPILE = "--xla_llvm_disable_expensive_passes=true --xla_backend_optimization_level=0"
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
+
+import contextlib  # noqa: E402
+import io  # noqa: E402
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
 import common  # noqa: E402
+import rpo_trukan  # noqa: E402
+
+# Small CartpoleSwingup runs from the command line (test_resilience, test_sharding): 8 chunks
+# of 4 iterations of 64 envs x 16 steps.
+SMALL = ["--task", "CartpoleSwingup", "--num-envs", "64", "--unroll-length", "16",
+         "--num-minibatches", "4", "--accumulate", "2", "--update-epochs", "1", "--hidden", "4",
+         "--num-eval-envs", "2", "--episode-length", "50", "--eval-every", "4096",
+         "--total-steps", str(8 * 4096)]
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        return sock.getsockname()[1]
+
+
+# The smallest run that exercises the whole trainer: CartpoleBalance, 8 envs, two chunks of
+# one 64-step batch (4 minibatches, 2 AdamW steps) and three evaluations (steps 0, 64, 128).
+SMALL_RUN = dict(task="CartpoleBalance", num_envs=8, num_eval_envs=2, unroll_length=8,
+                 num_minibatches=4, accumulate=2, update_epochs=1, eval_every=64,
+                 total_steps=128)
+
+
+def train_small(module, run_dir, **flags):
+    """Train module's Config at SMALL_RUN (and flags) into run_dir through common.train:
+    (cfg, final runner, run dir, what it printed)."""
+    cfg = module.Config(**{**SMALL_RUN, **flags}, run_dir=str(run_dir))
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        runner, run_dir = common.train(module.make_train(cfg))
+    return cfg, runner, run_dir, printed.getvalue()
+
+
+@pytest.fixture(scope="session")
+def trukan_run(tmp_path_factory):
+    """TruKAN-Learnable (hidden 6) at SMALL_RUN: the end-to-end test's TruKAN run, and the
+    finished run whose edges and video test_edges draws (one compile for both)."""
+    return train_small(rpo_trukan, tmp_path_factory.mktemp("trukan") / "run", hidden=6,
+                       learnable_knots=True)
 
 
 @pytest.fixture(scope="session")
@@ -25,3 +77,21 @@ def cartpole():
     """A 4-env CartpoleSwingup with a short time limit and its jitted step."""
     env = common.make_env("CartpoleSwingup", num_envs=4, episode_length=1000)
     return env, jax.jit(env.reset), jax.jit(env.step)
+
+
+# make test runs two pytest-xdist workers with --dist loadgroup: each test file is one unit of
+# work (its module fixtures are built once, on one worker), test_edges joins test_baselines for
+# their shared trukan_run, and the longest units are handed out first.
+GROUPS = {"test_edges": "test_baselines"}
+LONGEST_FIRST = ["test_sharding", "test_baselines", "test_resilience", "test_trukan",
+                 "test_common", "test_bench"]
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(items):
+    for item in items:
+        name = item.module.__name__
+        item.add_marker(pytest.mark.xdist_group(GROUPS.get(name, name)))
+    order = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: order.get(GROUPS.get(item.module.__name__, item.module.__name__),
+                                          len(order)))

@@ -14,6 +14,7 @@ import pytest
 from scipy.interpolate import BSpline
 
 import common
+from conftest import train_small
 import rpo_kan
 import rpo_mlp
 import rpo_sinekan
@@ -161,23 +162,34 @@ def test_every_rpo_flag_and_default_matches_rpo_trukan(module):
     assert not hasattr(module.Config(), "learnable_knots")
 
 
-@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan, rpo_mlp])
-def test_end_to_end_writes_finite_metrics_and_a_checkpoint(module, tmp_path, capsys):
-    # The core is rpo_trukan's (checked above) and its humanoid run is in test_trukan.py; here
-    # a small task checks each network trains end to end (the humanoid only adds compile time).
-    cfg = module.Config(task="CartpoleBalance", num_envs=8, num_eval_envs=2, unroll_length=8,
-                        num_minibatches=4, accumulate=2, update_epochs=1, eval_every=64,
-                        total_steps=128, run_dir=str(tmp_path / "run"))
-    runner, run_dir = common.train(module.make_train(cfg))
+FIRST_WEIGHT = {rpo_trukan: "coef", rpo_kan: "spline_weight", rpo_sinekan: "amplitude",
+                rpo_mlp: "weight"}  # a trained weight of each network's first layer
+
+
+@pytest.mark.parametrize("module", [rpo_trukan, rpo_kan, rpo_sinekan, rpo_mlp])
+def test_end_to_end_writes_finite_metrics_and_a_checkpoint(module, tmp_path, request):
+    # A small task: what is humanoid-specific (the env's sizes, the width they give, its
+    # checkpoint fields) is tested without training; here each network trains end to end.
+    if module is rpo_trukan:  # the run test_edges draws, trained once per session
+        cfg, runner, run_dir, printed = request.getfixturevalue("trukan_run")
+    else:
+        cfg, runner, run_dir, printed = train_small(module, tmp_path / "run")
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["env_steps"] for r in records] == [0, 64, 128]  # step 0: the untrained policy
     first, last = records[0]["eval_return_mean"], records[-1]["eval_return_mean"]
-    assert f"eval return {first:.2f} at step 0 -> {last:.2f} at step 128" in capsys.readouterr().out
+    assert f"eval return {first:.2f} at step 0 -> {last:.2f} at step 128" in printed
     for record in records:
         assert all(np.isfinite(v) for v in record.values() if isinstance(v, float))
-        assert record["device"] == jax.devices()[0].device_kind
+        assert {"eval_return_mean", "sps", "learning_rate"} <= set(record)
+        assert record["device"] == jax.devices()[0].device_kind  # the table's card column
+    for record in records[1:]:
+        assert {"policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction"} <= set(record)
     chex.assert_tree_all_finite(runner.params)
-    assert (run_dir / "checkpoint.npz").exists() and (run_dir / "learning_curve.png").exists()
+    initial = common.init_runners(module.make_train(cfg)).params
+    assert not np.allclose(runner.params["actor"]["layer0"][FIRST_WEIGHT[module]],
+                           initial["actor"]["layer0"][FIRST_WEIGHT[module]])
+    assert (run_dir / "checkpoint.npz").stat().st_size > 0
+    assert (run_dir / "learning_curve.png").stat().st_size > 0
     # every KAN run draws its edge functions; an MLP has none
     assert (run_dir / "edges.png").exists() == (module is not rpo_mlp)
     config = json.loads((run_dir / "config.json").read_text())

@@ -81,7 +81,7 @@ def test_more_finishers_than_the_pool_holds_reuse_its_starts_in_order():
     small = dataclasses.replace(env, pool_size=3)
     state, _ = jax.jit(small.reset)(jax.random.PRNGKey(4))  # lockstep: all four end together
     starts = _starts(small, state, 2, refill_every=2)
-    pool_obs = np.asarray(small.refill(state).pool.obs)  # the same refill as the first step's
+    pool_obs = np.asarray(jax.jit(small.refill)(state).pool.obs)  # the first step's refill
     assert [n for n, _ in starts] == [0, 1, 2, 3]
     for (n, o), slot in zip(starts, [0, 1, 2, 0]):  # the fourth finisher takes entry 0 again
         np.testing.assert_allclose(o, pool_obs[slot], rtol=1e-6)
@@ -214,6 +214,13 @@ def test_progress_line_reports_percent_steps_sps_eta_and_return():
              {"eval_return_mean": 14.0, "eval_return_std": 0.0}]
     assert "12.00 ± 2.00 over 2 seeds" in progress.line(250, seeds)
     assert "ETA ? |" in common.Progress(total_steps=1000).line(0, seeds)  # no rate yet
+    # several seeds: steps count per seed (as the header and the closing line); the rate and
+    # the ETA are of all seeds' steps together
+    three = common.Progress(total_steps=1000, num_seeds=3)
+    three.start_time -= 10.0
+    line = three.line(250, seeds + seeds[:1])
+    assert line.startswith("[ 25.0%]") and "steps          250 per seed" in line
+    assert "75 SPS over 3 seeds" in line and "ETA 0m30s" in line
 
 
 def _fake_run(path, model, seed, offset):

@@ -92,14 +92,9 @@ def test_sinekan_edge_with_one_amplitude_is_one_sine():
 
 
 @pytest.fixture(scope="module")
-def short_run(tmp_path_factory):
-    """A finished TruKAN-Learnable run on CartpoleBalance (128 steps)."""
-    run_dir = tmp_path_factory.mktemp("edges") / "run"
-    cfg = rpo_trukan.Config(task="CartpoleBalance", num_envs=8, num_eval_envs=2, unroll_length=8,
-                            num_minibatches=4, accumulate=2, eval_every=64, total_steps=128,
-                            hidden=6, learnable_knots=True, run_dir=str(run_dir))
-    common.train(rpo_trukan.make_train(cfg))
-    return run_dir
+def short_run(trukan_run):
+    """A finished TruKAN-Learnable run on CartpoleBalance (128 steps; conftest's trukan_run)."""
+    return trukan_run[2]
 
 
 def test_every_kan_run_ends_with_an_edges_png_and_the_command_draws_one(short_run, tmp_path,

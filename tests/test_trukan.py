@@ -122,6 +122,11 @@ def test_layer_norm_keeps_huge_inputs_finite_where_the_powers_overflow_without_i
 
 
 def test_parameter_counts_fit_the_paper_budgets_at_width_39_fixed_and_learnable():
+    # the trainer reads the humanoid's sizes from its env (built, nothing compiled)
+    trainer = R.make_train(R.Config(task="stand", num_envs=8, num_eval_envs=2))
+    assert (trainer.env.obs_size, trainer.env.action_size, trainer.hidden) == (67, 21, 39)
+    assert trainer.model == "TruKAN-Fixed"
+    assert trainer.sizes["policy_params"] == R.network_sizes(67, 21, 39, CFG)[0]
     hidden = R.choose_hidden(67, 21, CFG)
     policy, value = R.network_sizes(67, 21, hidden, CFG)
     assert hidden == 39
@@ -257,28 +262,6 @@ def test_obs_stats_merge_matches_numpy_mean_and_variance():
     np.testing.assert_allclose(normalized.mean(0), 0.0, atol=1e-4)
 
 
-def test_end_to_end_on_humanoid_stand_writes_finite_metrics_and_a_checkpoint(tmp_path):
-    cfg = R.Config(task="stand", num_envs=8, num_eval_envs=2, unroll_length=8,
-                   num_minibatches=4, accumulate=2, update_epochs=1, eval_every=64,
-                   total_steps=128, run_dir=str(tmp_path / "run"))
-    initial = common.init_runners(R.make_train(cfg))
-    runner, run_dir = common.train(R.make_train(cfg))
-    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    assert [r["env_steps"] for r in records] == [0, 64, 128]  # step 0: the untrained policy
-    for record in records:
-        assert all(np.isfinite(v) for v in record.values() if isinstance(v, float))
-        assert {"eval_return_mean", "sps", "learning_rate"} <= set(record)
-        assert record["device"] == jax.devices()[0].device_kind  # the table's card column
-    for record in records[1:]:
-        assert {"policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction"} <= set(record)
-    assert not np.allclose(runner.params["actor"]["layer0"]["coef"],
-                           initial.params["actor"]["layer0"]["coef"])
-    assert (run_dir / "checkpoint.npz").stat().st_size > 0
-    assert (run_dir / "learning_curve.png").stat().st_size > 0
-    config = json.loads((run_dir / "config.json").read_text())
-    assert config["model"] == "TruKAN-Fixed" and config["hidden"] == 39
-
-
 def test_learns_cartpole_swingup_well_above_a_random_policy(tmp_path):
     # Measured on the CPU: uniform random actions score about 25 on CartpoleSwingup (64
     # episodes: 25.2 +- 18.3); this run (seed 0) reaches about 100 (seeds 1, 2: 215 and 11).
@@ -314,7 +297,7 @@ def rollout_trainer(request):
     are not the identity)."""
     trainer = R.make_train(dataclasses.replace(ROLLOUT, perturb=request.param))
     collect = jax.jit(trainer.collect)
-    runner, _, _ = collect(trainer.init(jax.random.PRNGKey(0)))
+    runner, _, _ = collect(jax.jit(trainer.init)(jax.random.PRNGKey(0)))  # eager MJX: minutes
     assert float(runner.obs_stats.count) == 64
     return trainer, collect, runner
 
@@ -368,7 +351,7 @@ def test_a_truncated_step_bootstraps_from_the_final_obs_not_the_reset_obs(rollou
     actions = np.asarray(batch.action).reshape(T, N, -1)
     # Replay the rollout's env steps (deterministic given state and action).
     step = jax.jit(env.step)
-    state, outs = env.refill(runner.env_state), []  # as collect: fresh starts for the rollout
+    state, outs = jax.jit(env.refill)(runner.env_state), []  # as collect: fresh starts
     for t in range(T):
         state, out = step(state, jnp.clip(actions[t], -1.0, 1.0))
         outs.append(jax.device_get(out))
@@ -418,7 +401,7 @@ def test_a_short_learnable_knots_run_moves_the_knots_and_keeps_them_increasing()
     cfg = dataclasses.replace(ROLLOUT, learnable_knots=True, episode_length=1000,
                               learning_rate=1e-2, update_epochs=2)
     trainer = R.make_train(cfg)
-    runner = trainer.init(jax.random.PRNGKey(2))
+    runner = jax.jit(trainer.init)(jax.random.PRNGKey(2))
     after, _ = jax.jit(trainer.train_chunk)(runner)
     for net in ("actor", "critic"):
         for name, layer in runner.params[net].items():
