@@ -72,25 +72,30 @@ reproduce: install
 
 # The CPU grid (README, "Results on a CPU"): the five models and Brax PPO on three small DM
 # Control tasks, 3 seeds each (one vmapped program per model and task; Brax PPO one program
-# per seed), the paper's walk settings and --perturb update for every model, all at one env
-# count and step budget. Rerunning skips finished cells and resumes unfinished RPO ones from
-# their checkpoints; an unfinished Brax PPO cell restarts (Brax cannot resume). Compiled
-# programs are cached in .jax_cache, which shortens Brax PPO's later seeds. CPU_STEPS must be
-# a whole number of CPU_EVAL and of Brax PPO's eval interval (307,200 steps at 64 envs).
-CPU_RESULTS ?= results/cpu
+# per seed), all at one env count and step budget. PRESET=paper (the paper's walk settings,
+# --perturb update for every model) writes results/cpu; another preset (PRESET=brax: Brax
+# PPO's settings) writes results/cpu-PRESET and shares Brax PPO's cells in results/cpu (same
+# size). CPU_MODELS='"mlp rpo_mlp.py"' runs one model. Rerunning skips finished cells and
+# resumes unfinished RPO ones from their checkpoints; an unfinished Brax PPO cell restarts
+# (Brax cannot resume). Compiled programs are cached in .jax_cache, which shortens Brax PPO's
+# later seeds. CPU_STEPS must be a whole number of CPU_EVAL and of Brax PPO's eval interval
+# (307,200 steps at 64 envs).
+PRESET ?= paper
+CPU_RESULTS ?= $(if $(filter paper,$(PRESET)),results/cpu,results/cpu-$(PRESET))
+BRAX_RESULTS ?= results/cpu
 CPU_TASKS ?= WalkerWalk CartpoleSwingup PointMass
 CPU_ENVS ?= 64
 CPU_STEPS ?= 307200
 CPU_EVAL ?= 61440
-CPU_FIGURE ?= docs/cpu_grid.png
-CPU_RPO = --perturb update --num-seeds 3 --num-envs $(CPU_ENVS) --num-eval-envs 16 \
+CPU_FIGURE ?= $(if $(filter paper,$(PRESET)),docs/cpu_grid.png,docs/cpu_grid_$(PRESET).png)
+CPU_RPO = --preset $(PRESET) --perturb update --num-seeds 3 --num-envs $(CPU_ENVS) --num-eval-envs 16 \
   --total-steps $(CPU_STEPS) --eval-every $(CPU_EVAL)
 CPU_MODELS = "trukan-fixed rpo_trukan.py" "trukan-learnable rpo_trukan.py --learnable-knots" \
        "kan rpo_kan.py" "sinekan rpo_sinekan.py" "mlp rpo_mlp.py"
 CPU_DONE = grep -qs '"env_steps": $(CPU_STEPS),' $$dir/metrics.jsonl
 reproduce-cpu: install
 	export JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache; \
-	for task in $(CPU_TASKS); do for seed in 0 1 2; do dir=$(CPU_RESULTS)/brax_ppo-$$task-s$$seed; \
+	for task in $(CPU_TASKS); do for seed in 0 1 2; do dir=$(BRAX_RESULTS)/brax_ppo-$$task-s$$seed; \
 	  if $(CPU_DONE); then echo "$$dir: finished"; else rm -rf $$dir; \
 	  $(BIN)/python brax_ppo.py --task $$task --seed $$seed --num-envs $(CPU_ENVS) \
 	    --num-eval-envs 16 --total-steps $(CPU_STEPS) --eval-every $(CPU_STEPS) \
@@ -101,8 +106,8 @@ reproduce-cpu: install
 	  elif [ -f $$dir/checkpoint.npz ]; then $(BIN)/python $$1 --resume $$dir || exit 1; \
 	  else rm -rf $$dir; $(BIN)/python "$$@" --task $$task $(CPU_RPO) --run-dir $$dir || exit 1; fi; \
 	done; done
-	$(BIN)/python common.py plot $(CPU_RESULTS)/* -o $(CPU_FIGURE)
-	$(BIN)/python common.py table $(CPU_RESULTS)/*
+	cells=$$(ls -d $(CPU_RESULTS)/* $(BRAX_RESULTS)/brax_ppo-* | sort -u); \
+	$(BIN)/python common.py plot $$cells -o $(CPU_FIGURE) && $(BIN)/python common.py table $$cells
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -625,10 +625,20 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"error: {message} (see --help)\n")
 
 
-def parse_args(config_cls: type, argv: list[str] | None = None, description: str = ""
-               ) -> tuple[Any, dict, str | None, bool]:
+def preset_help(presets: dict[str, dict]) -> str:
+    """--preset's help text: each preset's name and the flags it sets."""
+    def as_flags(values: dict) -> str:
+        return " ".join(f"--{k.replace('_', '-')} {v}" if not isinstance(v, bool) else
+                        f"--{'' if v else 'no-'}{k.replace('_', '-')}" for k, v in values.items())
+    return ("flag values set together, an explicit flag wins; " + "; ".join(
+        f"{name}: {as_flags(values) or 'the defaults shown here'}" for name, values in presets.items()))
+
+
+def parse_args(config_cls: type, argv: list[str] | None = None, description: str = "",
+               presets: dict[str, dict] | None = None) -> tuple[Any, dict, str | None, bool]:
     """(config, the flags given explicitly, --resume RUN_DIR or None, --distributed): one flag
-    per Config field, its help text beside its default."""
+    per Config field, its help text beside its default. --preset NAME (a Config field) makes
+    presets[NAME]'s values the defaults, so a flag given explicitly still wins."""
     argv = sys.argv[1:] if argv is None else argv
     parser = OneLineParser(description=description,
                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -646,6 +656,9 @@ def parse_args(config_cls: type, argv: list[str] | None = None, description: str
         else:
             parser.add_argument(flag, type=kind, default=field.default,
                                 choices=field.metadata.get("choices"), help=field.metadata["help"])
+    if presets:
+        chosen, _ = parser.parse_known_args(argv)  # first pass: which preset
+        parser.set_defaults(**presets[chosen.preset])
     args = vars(parser.parse_args(argv))
     resume, distributed = args.pop("resume"), args.pop("distributed")
     given = {name for name in args
@@ -657,7 +670,8 @@ def parse_args(config_cls: type, argv: list[str] | None = None, description: str
 # Flags that may differ when a run is resumed: where it lives and how long it goes on.
 RESUMABLE_CHANGES = ("run_dir", "total_steps")
 # What config.json holds besides the flags (see run_config).
-DERIVED_KEYS = {"model", "algorithm", "hidden", "policy_params", "value_params", "knot_params"}
+DERIVED_KEYS = {"model", "algorithm", "hidden", "policy_params", "value_params", "knot_params",
+                "preset_flags"}
 
 
 def resume_config(config_cls: type, run_dir: Path, overrides: dict) -> tuple[Any, str]:
@@ -683,10 +697,11 @@ def resume_config(config_cls: type, run_dir: Path, overrides: dict) -> tuple[Any
 
 def run_config(trainer: Any) -> dict:
     """What config.json records: every flag plus the derived model, the rpo file that ran it
-    (for `edges` and `video`), the width and the counts."""
-    algorithm = Path(algorithm_module(trainer).__file__).stem
-    return {**dataclasses.asdict(trainer.cfg), "model": trainer.model, "algorithm": algorithm,
-            "hidden": trainer.hidden, **trainer.sizes}
+    (for `edges` and `video`), the width, the counts and the flags its preset set."""
+    module = algorithm_module(trainer)
+    return {**dataclasses.asdict(trainer.cfg), "model": trainer.model,
+            "algorithm": Path(module.__file__).stem, "hidden": trainer.hidden, **trainer.sizes,
+            "preset_flags": module.PRESETS[trainer.cfg.preset]}
 
 
 def default_run_dir(trainer: Any) -> str:
@@ -860,10 +875,10 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
 
 
 def run_main(config_cls: type, make_train: Callable[[Any], Any], description: str,
-             argv: list[str] | None = None) -> int:
+             presets: dict[str, dict], argv: list[str] | None = None) -> int:
     """An rpo_*.py file's command line: parse, resume or start, train; 0, or 2 with one
     `error:` line for bad input, a refused resume or a non-finite run."""
-    cfg, given, resume, distributed = parse_args(config_cls, argv, description)
+    cfg, given, resume, distributed = parse_args(config_cls, argv, description, presets)
     try:
         if cfg.run_dir and not resume:  # before the envs are built; with --distributed every
             refuse_existing_run_dir(cfg.run_dir)  # host refuses, not process 0 alone

@@ -30,6 +30,19 @@ TASK_DEFAULTS = {
     "run": {"zeta": 0.2, "ent_coef": 2e-3, "learning_rate": 1e-3},
 }
 
+# --preset NAME: flag values set together (an explicit flag still wins; config.json records
+# them as preset_flags). paper: the defaults below. brax: Playground's Brax PPO settings for
+# DM Control in this core's flags, the parity check (docs/tuning.md): its discount, unroll,
+# entropy cost, clip, Adam, raw rewards x 10 and unclipped value loss, and its minibatch size
+# (num_envs / 2 x 30 samples) and 16 epochs, so as many gradient steps per env step.
+PRESETS = {
+    "paper": {},
+    "brax": {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate": 1,
+             "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0,
+             "learning_rate": 1e-3, "normalize_rewards": False, "reward_scale": 10.0,
+             "clip_value": False, "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999},
+}
+
 
 _flag = common.flag  # a field with its --help text
 
@@ -38,6 +51,7 @@ _flag = common.flag  # a field with its --help text
 class Config:
     task: str = _flag("stand", "stand, walk, run (MuJoCo Playground humanoids) or any playground "
                                "DM Control Suite name, e.g. CartpoleSwingup")
+    preset: str = _flag("paper", common.preset_help(PRESETS), choices=tuple(PRESETS))
     seed: int = _flag(0, "random seed (seeds seed .. seed + num_seeds - 1 with --num-seeds)")
     num_seeds: int = _flag(1, "independent seeds trained together in one program (vmap)")
     total_steps: int = _flag(32_000_000, "environment steps to train for")
@@ -54,7 +68,11 @@ class Config:
     normalize_rewards: bool = _flag(True, "divide rewards by the running std of the discounted "
                                           "return (CleanRL's NormalizeReward), so the value "
                                           "clip is in units of the return's spread")
+    reward_scale: float = _flag(1.0, "multiply rewards by this before GAE (Brax PPO's "
+                                     "reward_scaling; --normalize-rewards divides it out again)")
     clip_eps: float = _flag(0.2, "PPO ratio clip and value clip")
+    clip_value: bool = _flag(True, "clip the value loss around the rollout's values by clip_eps "
+                                   "(PPO, CleanRL); --no-clip-value: plain squared error (Brax)")
     vf_coef: float = _flag(0.5, "value loss weight")
     ent_coef: float | None = _flag(None, "entropy bonus (task default 3e-3/2e-3/2e-3)")
     zeta: float | None = _flag(None, "RPO perturbation z ~ U(-zeta, zeta) (task default "
@@ -336,7 +354,10 @@ def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config):
     pg_loss, approx_kl, clip_fraction = clipped_policy_loss(logp, batch.logp_old, advantage,
                                                             cfg.clip_eps)
     value = value_fn(params["critic"], batch.obs, cfg)
-    v_loss = clipped_value_loss(value, batch.value_old, batch.ret, cfg.clip_eps)
+    if cfg.clip_value:
+        v_loss = clipped_value_loss(value, batch.value_old, batch.ret, cfg.clip_eps)
+    else:
+        v_loss = 0.5 * ((value - batch.ret) ** 2).mean()
     entropy = gaussian_entropy(std).mean()
     loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
     metrics = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy,
@@ -510,7 +531,7 @@ def make_train(cfg: Config) -> Trainer:
         obs = common.normalize_obs(stats, traj.obs)
         final_obs = common.normalize_obs(stats, out.final_obs)
         next_values = value_fn(runner.params["critic"], final_obs, cfg)
-        rewards = out.reward
+        rewards = out.reward * cfg.reward_scale
         if cfg.normalize_rewards:
             reward_stats, discounted, rewards = common.scale_rewards(
                 runner.reward_stats, runner.discounted_return, rewards, done, cfg.gamma)
@@ -568,7 +589,7 @@ def make_train(cfg: Config) -> Trainer:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return common.run_main(Config, make_train, __doc__.split("\n\n")[0], argv)
+    return common.run_main(Config, make_train, __doc__.split("\n\n")[0], PRESETS, argv)
 
 
 if __name__ == "__main__":

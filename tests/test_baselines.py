@@ -146,6 +146,7 @@ def test_rpo_core_source_is_identical_to_rpo_trukan(module):
         assert inspect.getsource(getattr(module, name)) == inspect.getsource(
             getattr(rpo_trukan, name)), name
     assert module.TASK_DEFAULTS == rpo_trukan.TASK_DEFAULTS
+    assert module.PRESETS == rpo_trukan.PRESETS  # the same --preset flags in every file
 
 
 def _shared_flags(module):
@@ -214,3 +215,42 @@ def test_mlp_is_cleanrls_orthogonal_tanh_net_at_the_value_budget():
     h = np.tanh(np.tanh(np.asarray(x) @ actor["layer0"]["weight"]) @ actor["layer1"]["weight"])
     np.testing.assert_allclose(rpo_mlp.apply_network(actor, x, cfg),
                                h @ np.asarray(actor["layer2"]["weight"]), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("module", [rpo_trukan, rpo_mlp])
+def test_a_preset_sets_its_flags_and_an_explicit_flag_wins(module):
+    paper, given, _, _ = common.parse_args(module.Config, ["--task", "walk"], "", module.PRESETS)
+    assert paper == module.Config(task="walk") and given == {"task": "walk"}
+    for name, values in module.PRESETS.items():
+        cfg, _, _, _ = common.parse_args(module.Config, ["--preset", name], "", module.PRESETS)
+        assert cfg.preset == name
+        assert {k: getattr(cfg, k) for k in values} == values
+        unset = {f.name for f in dataclasses.fields(cfg)} - set(values) - {"preset"}
+        assert all(getattr(cfg, k) == getattr(module.Config(), k) for k in unset)
+    brax = module.PRESETS["brax"]
+    assert brax["gamma"] != 0.97 and brax["normalize_rewards"] is False
+    cfg, given, _, _ = common.parse_args(
+        module.Config, ["--gamma", "0.97", "--preset", "brax", "--normalize-rewards"], "",
+        module.PRESETS)
+    assert cfg.gamma == 0.97 and cfg.normalize_rewards  # explicit, before or after --preset
+    assert cfg.unroll_length == brax["unroll_length"]
+    assert set(given) == {"gamma", "preset", "normalize_rewards"}
+
+
+def test_help_lists_every_presets_flags(capsys):
+    with pytest.raises(SystemExit):
+        rpo_trukan.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for name, values in rpo_trukan.PRESETS.items():
+        assert f"{name}: " in text
+        for key in values:
+            assert key.replace("_", "-") in text.replace("- ", "-"), key
+
+
+def test_config_json_records_the_preset_and_the_flags_it_set(tmp_path):
+    cfg, _, _, _ = common.parse_args(rpo_mlp.Config, [
+        "--preset", "brax", "--task", "CartpoleBalance", "--num-envs", "8", "--num-eval-envs",
+        "2"], "", rpo_mlp.PRESETS)
+    config = common.run_config(rpo_mlp.make_train(cfg))  # builds the envs, compiles nothing
+    assert config["preset"] == "brax" and config["preset_flags"] == rpo_mlp.PRESETS["brax"]
+    assert {k: config[k] for k in rpo_mlp.PRESETS["brax"]} == rpo_mlp.PRESETS["brax"]

@@ -249,6 +249,23 @@ def test_rpo_loss_against_hand_computed_values(perturb):
         assert float(other) != float(loss)
 
 
+def test_no_clip_value_is_the_plain_squared_error_in_the_rpo_loss():
+    cfg = dataclasses.replace(CFG, zeta=0.0, layer_norm=False)
+    actor = constant_actor(cfg, 0.2, 0.0)
+    critic = jax.tree_util.tree_map(jnp.zeros_like, R.init_network(jax.random.PRNGKey(1), 2, 1, 3, cfg))
+    critic["layer2"]["bias"] = jnp.array([1.0])  # V = 1 everywhere
+    batch = R.Batch(obs=jnp.zeros((2, 2)), action=jnp.zeros((2, 1)), logp_old=jnp.zeros(2),
+                    value_old=jnp.array([0.1, -0.1]), advantage=jnp.array([1.0, 3.0]),
+                    ret=jnp.array([1.0, 0.0]))
+    losses = {clip: R.rpo_loss({"actor": actor, "critic": critic}, batch, jax.random.PRNGKey(0),
+                               dataclasses.replace(cfg, clip_value=clip))[1]["value_loss"]
+              for clip in (True, False)}
+    # clipped: V_old + clip(1 - V_old, +-0.2) = [0.3, 0.1]; max((V - R)^2, (that - R)^2) =
+    # max([0, 1], [0.49, 0.01]) -> 0.5 * (0.49 + 1) / 2; unclipped: 0.5 * (0 + 1) / 2
+    np.testing.assert_allclose(losses[True], 0.3725, rtol=1e-6)
+    np.testing.assert_allclose(losses[False], 0.25, rtol=1e-6)
+
+
 def test_obs_stats_merge_matches_numpy_mean_and_variance():
     rng = np.random.default_rng(9)
     chunks = [rng.normal(3.0, 2.0, (n, 4)).astype(np.float32) for n in (5, 17, 40)]
@@ -295,7 +312,9 @@ ROLLOUT = R.Config(task="CartpoleSwingup", num_envs=8, num_eval_envs=2, unroll_l
 def rollout_trainer(request):
     """(trainer, jitted collect, runner after one warm-up collect, so the obs statistics
     are not the identity)."""
-    trainer = R.make_train(dataclasses.replace(ROLLOUT, perturb=request.param))
+    # update mode also scales the rewards (--reward-scale), which the bootstrap test checks
+    scale = {"rollout": 1.0, "update": 10.0}[request.param]
+    trainer = R.make_train(dataclasses.replace(ROLLOUT, perturb=request.param, reward_scale=scale))
     collect = jax.jit(trainer.collect)
     runner, _, _ = collect(jax.jit(trainer.init)(jax.random.PRNGKey(0)))  # eager MJX: minutes
     assert float(runner.obs_stats.count) == 64
@@ -356,7 +375,7 @@ def test_a_truncated_step_bootstraps_from_the_final_obs_not_the_reset_obs(rollou
         state, out = step(state, jnp.clip(actions[t], -1.0, 1.0))
         outs.append(jax.device_get(out))
     value = lambda obs: np.asarray(R.value_fn(critic, common.normalize_obs(runner.obs_stats, obs), cfg))  # noqa: E731
-    reward = np.stack([o.reward for o in outs])
+    reward = cfg.reward_scale * np.stack([o.reward for o in outs])
     truncated = np.stack([o.truncated for o in outs])
     assert truncated.sum() >= N and not np.stack([o.terminated for o in outs]).any()
     from_final = reward + cfg.gamma * np.stack([value(o.final_obs) for o in outs])
