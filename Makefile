@@ -17,7 +17,7 @@ $(STAMP): requirements.txt
 
 # Two pytest-xdist workers, each test file one unit (tests/conftest.py says why).
 test: install render-libs
-	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --durations=15 tests
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder --durations=15 tests
 
 # TruKAN-RPO at the paper's walk settings on FingerSpin, CPU-sized (about 10 minutes on 2
 # cores, see README), then a video of one evaluation episode; the run directory also holds

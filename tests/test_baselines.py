@@ -167,14 +167,18 @@ FIRST_WEIGHT = {rpo_trukan: "coef", rpo_kan: "spline_weight", rpo_sinekan: "ampl
                 rpo_mlp: "weight"}  # a trained weight of each network's first layer
 
 
-@pytest.mark.parametrize("module", [rpo_trukan, rpo_kan, rpo_sinekan, rpo_mlp])
-def test_end_to_end_writes_finite_metrics_and_a_checkpoint(module, tmp_path, request):
+@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan, rpo_mlp])
+def test_end_to_end_writes_finite_metrics_and_a_checkpoint(module, tmp_path):
     # A small task: what is humanoid-specific (the env's sizes, the width they give, its
     # checkpoint fields) is tested without training; here each network trains end to end.
-    if module is rpo_trukan:  # the run test_edges draws, trained once per session
-        cfg, runner, run_dir, printed = request.getfixturevalue("trukan_run")
-    else:
-        cfg, runner, run_dir, printed = train_small(module, tmp_path / "run")
+    check_end_to_end(module, *train_small(module, tmp_path / "run"))
+
+
+def test_trukan_end_to_end_writes_finite_metrics_and_a_checkpoint(trukan_run):
+    check_end_to_end(rpo_trukan, *trukan_run)  # the run test_edges draws, trained once
+
+
+def check_end_to_end(module, cfg, runner, run_dir, printed):
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["env_steps"] for r in records] == [0, 64, 128]  # step 0: the untrained policy
     first, last = records[0]["eval_return_mean"], records[-1]["eval_return_mean"]

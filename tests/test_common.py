@@ -331,3 +331,17 @@ def test_readme_shows_the_table_of_the_committed_cpu_grid():
     table = common.results_table(runs)
     assert table.count("| 3 | 0.31M |") == 3 * 6  # every cell: 3 seeds, the whole budget
     assert table in (root / "README.md").read_text()
+
+
+def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_runs(capsys):
+    root = Path(common.__file__).parent
+    sys.path.insert(0, str(root / "scripts"))
+    import ablation_table
+
+    page = (root / "docs" / "tuning.md").read_text()
+    assert ablation_table.main() == 0
+    assert capsys.readouterr().out.strip() in page
+    parity = common.results_table([str(p) for p in sorted((root / "results" / "cpu-brax").iterdir())])
+    for row in parity.splitlines():
+        if row.startswith("| MLP |"):  # MLP-RPO --preset brax: last return and its seeds' range
+            assert row.split(" | ")[1] in page, row

@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# The RPO ablation (docs/tuning.md): one setting changed at a time from the paper's preset
+# toward Brax PPO's, and from the brax preset back toward the paper's, on the CPU grid's
+# tasks and size (64 envs, 307,200 steps, 3 seeds in one program, 16 eval episodes).
+#
+#   bash scripts/ablation.sh [SETTING ...]      (default: every setting below)
+#   MODELS="mlp trukan-fixed" TASKS="PointMass CartpoleSwingup WalkerWalk" bash scripts/ablation.sh
+#
+# Each cell is results/ablation/SETTING/MODEL-TASK (metrics.jsonl, config.json); a finished
+# cell is skipped and an unfinished one resumed from its checkpoint. The paper setting itself
+# is the committed grid (results/cpu). Table: python common.py table results/ablation/*/*
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+MODELS=${MODELS:-"mlp trukan-fixed"}
+TASKS=${TASKS:-"PointMass CartpoleSwingup WalkerWalk"}
+STEPS=307200
+SIZE="--perturb update --num-seeds 3 --num-envs 64 --num-eval-envs 16 --total-steps $STEPS --eval-every 61440"
+declare -A FLAGS=(
+  [paper+gamma]="--gamma 0.995"
+  [paper+steps]="--accumulate 1"
+  [paper+ent]="--ent-coef 0.01"
+  [paper+zeta0]="--zeta 0"
+  [paper+rollout]="--perturb rollout"
+  [paper+raw-rewards]="--no-normalize-rewards --reward-scale 10 --no-clip-value"
+  [paper+adam]="--clip-eps 0.3 --weight-decay 0 --max-grad-norm 0 --adam-b2 0.999"
+  [paper+gamma+steps+ent]="--gamma 0.995 --accumulate 1 --ent-coef 0.01"
+  [paper+no-ln]="--no-layer-norm"  # TruKAN only (MODELS=trukan-fixed)
+  [paper+gamma+steps+ent+no-ln]="--gamma 0.995 --accumulate 1 --ent-coef 0.01 --no-layer-norm"
+  [brax]="--preset brax"
+  [brax-gamma]="--preset brax --gamma 0.97"
+  [brax-epochs]="--preset brax --update-epochs 4"
+  [brax-ent]="--preset brax --ent-coef 0.002"
+  [brax-zeta]="--preset brax --zeta 0.1"
+  [brax-rewards]="--preset brax --normalize-rewards --reward-scale 1 --clip-value"
+)
+declare -A FILE=([mlp]=rpo_mlp.py [trukan-fixed]=rpo_trukan.py [kan]=rpo_kan.py
+                 [sinekan]=rpo_sinekan.py [trukan-learnable]="rpo_trukan.py --learnable-knots")
+export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
+for setting in "${@:-${!FLAGS[@]}}"; do
+  [ -n "${FLAGS[$setting]+x}" ] || { echo "error: unknown setting $setting" >&2; exit 2; }
+  for task in $TASKS; do for model in $MODELS; do
+    dir=results/ablation/$setting/$model-$task
+    if grep -qs "\"env_steps\": $STEPS," "$dir/metrics.jsonl"; then echo "$dir: finished"
+    elif [ -f "$dir/checkpoint.npz" ]; then $PY ${FILE[$model]%% *} --resume "$dir"
+    else rm -rf "$dir"; $PY ${FILE[$model]} --task "$task" $SIZE ${FLAGS[$setting]} --run-dir "$dir"
+    fi
+  done; done
+done

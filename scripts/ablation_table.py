@@ -1,0 +1,70 @@
+"""The ablation's table (docs/tuning.md): a row per setting, a column per task, each cell the
+last eval return (mean over seeds, min - max) and the mean of the seeds' peaks.
+
+    python scripts/ablation_table.py            # every setting under results/ablation
+
+The paper setting is the committed CPU grid (results/cpu, --perturb update), the brax setting
+results/cpu-brax where it has the model (make reproduce-cpu PRESET=brax), and the Brax PPO
+row its committed cells (results/cpu/brax_ppo-*); a cell without a run says "not run yet".
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import common  # noqa: E402
+
+TASKS = ("PointMass", "CartpoleSwingup", "WalkerWalk")
+MODELS = {"mlp": "MLP", "trukan-fixed": "TruKAN-Fixed"}
+REFERENCE = {"paper": ROOT / "results/cpu", "brax": ROOT / "results/cpu-brax"}
+
+
+def cell(run_dir: Path) -> str:
+    if not (run_dir / "metrics.jsonl").exists():
+        return "not run yet"
+    seeds = next(iter(common.seed_curves(common.load_runs([str(run_dir)])).values()))
+    steps = common.aggregate(seeds)[0]
+    last = [returns[len(steps) - 1] for _, returns in seeds]
+    peak = [returns[: len(steps)].max() for _, returns in seeds]
+    if steps[-1] < 307_200:
+        return f"unfinished ({steps[-1] / 1e6:.2f}M)"
+    return f"{np.mean(last):.1f} ({min(last):.1f} - {max(last):.1f}) / {np.mean(peak):.1f}"
+
+
+def setting_dir(setting: str) -> Path:
+    return REFERENCE.get(setting, ROOT / "results/ablation" / setting)
+
+
+def main() -> int:
+    settings = ["paper"] + sorted(p.name for p in (ROOT / "results/ablation").glob("paper+*"))
+    settings += ["brax"] + sorted(p.name for p in (ROOT / "results/ablation").glob("brax-*"))
+    header = "| setting | " + " | ".join(TASKS) + " |\n| --- |" + " --- |" * len(TASKS)
+    brax = []
+    for task in TASKS:
+        dirs = sorted(str(p) for p in (ROOT / "results/cpu").glob(f"brax_ppo-{task}-s*"))
+        brax.append(cell_of_runs(dirs) if dirs else "not run yet")
+    for key, model in MODELS.items():
+        print(f"#### {model}\n\n{header}")
+        print("| Brax PPO (reference) | " + " | ".join(brax) + " |")
+        for setting in settings:
+            cells = [cell(setting_dir(setting) / f"{key}-{task}") for task in TASKS]
+            if any(c != "not run yet" for c in cells):
+                print(f"| {setting} | " + " | ".join(cells) + " |")
+        print()
+    return 0
+
+
+def cell_of_runs(run_dirs: list[str]) -> str:
+    seeds = next(iter(common.seed_curves(common.load_runs(run_dirs)).values()))
+    last = [returns[-1] for _, returns in seeds]
+    peak = [returns.max() for _, returns in seeds]
+    return f"{np.mean(last):.1f} ({min(last):.1f} - {max(last):.1f}) / {np.mean(peak):.1f}"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
