@@ -16,8 +16,8 @@ CACHE = Path(tempfile.gettempdir()) / f"trukan-jax-cache-{RUN_ID}"
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(CACHE))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 # The suite compiles many small MJX programs and runs each briefly: LLVM's cheap pipeline
-# compiles them about a third faster (measured on the 2-core CPU: 488 s -> 360 s for the four
-# end-to-end tests). Float semantics are unchanged (no fast-math either way); the subprocess
+# compiles them about a quarter faster (measured on the 2-core CPU, beside a training run that
+# shared it: 488 s -> 360 s for the four end-to-end tests). Float semantics are unchanged (no fast-math either way); the subprocess
 # tests inherit the flags, so both sides of each comparison compile alike.
 FAST_COMPILE = "--xla_llvm_disable_expensive_passes=true --xla_backend_optimization_level=0"
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
@@ -83,7 +83,8 @@ def cartpole():
 # so its module fixtures are built once, on one worker. A group is a test file, except that
 # the tests of the session's trukan_run (TruKAN's end-to-end test and test_edges' run) form
 # their own; the longest units are handed out first (--no-loadscope-reorder keeps this order).
-# Measured on a fresh clone (2 cores): 37m18s in one process before, 15m22s on two workers.
+# Measured on fresh clones (2 cores): 37m18s in one process (856416e), 13m43s on two workers
+# (d322c55).
 LONGEST_FIRST = ["test_sharding", "test_resilience", "test_trukan", "test_baselines",
                  "test_common", "trukan_run", "test_edges", "test_bench"]
 
