@@ -109,6 +109,9 @@ class Config:
                        choices=("shared", "per-output"))
     slow_lr_scale: float = _flag(0.1, "learning-rate multiplier for the knots")
     layer_norm: bool = _flag(True, "LayerNorm before every TruKAN layer (keeps powers bounded)")
+    input_layer_norm: bool = _flag(True, "with --layer-norm, before the first layer too (the "
+                                         "paper); --no-input-layer-norm keeps the observation's "
+                                         "scale, which the obs normaliser already bounds")
 
     def resolved(self) -> "Config":
         """Fill the per-task defaults that were left unset."""
@@ -207,11 +210,12 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
     return (x - mean) * jax.lax.rsqrt(var + 1e-5) * scale + bias
 
 
-def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config) -> dict:
-    """Coefficients ~ N(0, 1e-2^2) and zero bias, as the TruKAN reference code."""
+def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, norm: bool) -> dict:
+    """Coefficients ~ N(0, 1e-2^2) and zero bias, as the TruKAN reference code; with norm a
+    LayerNorm's scale and bias (its presence is what apply_layer reads)."""
     shape = (fan_in, fan_out, cfg.order + 1 + cfg.num_knots)
     layer = {"coef": 1e-2 * jax.random.normal(key, shape), "bias": jnp.zeros(fan_out)}
-    if cfg.layer_norm:
+    if norm:
         layer.update(ln_scale=jnp.ones(fan_in), ln_bias=jnp.zeros(fan_in))
     if cfg.learnable_knots:
         edges = (fan_in,) if cfg.knots == "shared" else (fan_in, fan_out)
@@ -229,7 +233,7 @@ def layer_knots(layer: dict, cfg: Config) -> jax.Array:
 
 def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
     """y_o = sum_i phi_io(x_i) + b_o, one contraction over (input, basis)."""
-    if cfg.layer_norm:
+    if "ln_scale" in layer:
         x = layer_norm(x, layer["ln_scale"], layer["ln_bias"])
     knots, k = layer_knots(layer, cfg), cfg.order
     if knots.ndim == 2:  # shared knots: one (B, (k+1+K) I) @ ((k+1+K) I, O) matmul
@@ -242,10 +246,10 @@ def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
 
 
 def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
-    """One layer's edges for `common.py edges`: x (B, I) its inputs -> the values the edges
+    """One layer's edges for `analyze.py edges`: x (B, I) its inputs -> the values the edges
     see (after the LayerNorm) and phi, a function (G, I) -> (G, I, O) evaluating every
     phi_io(u) = sum_f coef_iof basis_f(u) (the bias belongs to the node), with the knots."""
-    u = layer_norm(x, layer["ln_scale"], layer["ln_bias"]) if cfg.layer_norm else x
+    u = layer_norm(x, layer["ln_scale"], layer["ln_bias"]) if "ln_scale" in layer else x
     knots = layer_knots(layer, cfg)
     pattern = "gif,iof->gio" if knots.ndim == 2 else "giof,iof->gio"
     return {"inputs": u, "knots": knots,
@@ -257,7 +261,9 @@ def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
 def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
     sizes = [in_size, hidden, hidden, out_size]
     keys = jax.random.split(key, 3)
-    return {f"layer{i}": init_layer(keys[i], sizes[i], sizes[i + 1], cfg) for i in range(3)}
+    norm = [cfg.layer_norm and (i > 0 or cfg.input_layer_norm) for i in range(3)]
+    return {f"layer{i}": init_layer(keys[i], sizes[i], sizes[i + 1], cfg, norm[i])
+            for i in range(3)}
 
 
 def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:

@@ -8,7 +8,7 @@
 #
 # Each cell is results/ablation/SETTING/MODEL-TASK (metrics.jsonl, config.json); a finished
 # cell is skipped and an unfinished one resumed from its checkpoint. The paper setting itself
-# is the committed grid (results/cpu). Table: python common.py table results/ablation/*/*
+# is the committed grid (results/cpu). Table: python analyze.py table results/ablation/*/*
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -27,7 +27,9 @@ declare -A FLAGS=(
   [paper+gamma+steps+ent]="--gamma 0.995 --accumulate 1 --ent-coef 0.01"
   [paper+no-ln]="--no-layer-norm"  # TruKAN only (MODELS=trukan-fixed)
   [paper+gamma+steps+ent+no-ln]="--gamma 0.995 --accumulate 1 --ent-coef 0.01 --no-layer-norm"
+  [paper+no-input-ln]="--no-input-layer-norm"  # TruKAN only: LayerNorm on hidden layers only
   [brax]="--preset brax"
+  [brax+no-input-ln]="--preset brax --no-input-layer-norm"  # TruKAN only
   [brax-gamma]="--preset brax --gamma 0.97"
   [brax-epochs]="--preset brax --update-epochs 4"
   [brax-ent]="--preset brax --ent-coef 0.002"

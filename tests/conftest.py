@@ -66,10 +66,11 @@ def train_small(module, run_dir, **flags):
 
 @pytest.fixture(scope="session")
 def trukan_run(tmp_path_factory):
-    """TruKAN-Learnable (hidden 6) at SMALL_RUN: the end-to-end test's TruKAN run, and the
-    finished run whose edges and video test_edges draws (one compile for both)."""
+    """TruKAN-Learnable (hidden 6) at SMALL_RUN: the end-to-end test's TruKAN run, the
+    finished run whose edges and video test_edges draws, and the run whose knots
+    test_trukan checks (one compile for all; lr 1e-2 and 2 epochs so the knots move far)."""
     return train_small(rpo_trukan, tmp_path_factory.mktemp("trukan") / "run", hidden=6,
-                       learnable_knots=True)
+                       learnable_knots=True, learning_rate=1e-2, update_epochs=2)
 
 
 @pytest.fixture(scope="session")

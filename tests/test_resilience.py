@@ -65,11 +65,17 @@ def test_a_run_killed_with_sigkill_and_resumed_ends_with_the_same_parameters(fin
 
 
 def test_a_nan_stops_the_run_naming_the_step_and_keeps_the_last_checkpoint(
-        finished_run, tmp_path, monkeypatch, capsys):
+        finished_run, tmp_path, capsys):
     run_dir = tmp_path / "nan"
     shutil.copytree(finished_run[0], run_dir)
-    before = (run_dir / "checkpoint.npz").read_bytes(), (run_dir / "metrics.jsonl").read_text()
-    monkeypatch.setattr(R, "clipped_value_loss", lambda *args: jnp.float32(jnp.nan))
+    # A finite but huge critic bias: the values' squares overflow inside the next chunk. Data,
+    # not a patched function, so the program compiled for finished_run is reused.
+    path = run_dir / "checkpoint.npz"
+    runner, meta = common.load_checkpoint(path, finished_run[1])
+    critic = {**runner.params["critic"]}
+    critic["layer2"] = {**critic["layer2"], "bias": jnp.full_like(critic["layer2"]["bias"], 1e30)}
+    common.save_checkpoint(path, runner._replace(params={**runner.params, "critic": critic}), meta)
+    before = path.read_bytes(), (run_dir / "metrics.jsonl").read_text()
     code = R.main(["--resume", str(run_dir), "--total-steps", str(10 * 4096)])
     err = capsys.readouterr().err
     assert code == 2

@@ -61,7 +61,7 @@ def test_truncated_power_basis_spans_the_cubic_b_spline_space():
 def test_fixed_knots_are_the_interior_points_and_learnable_knots_start_there():
     np.testing.assert_allclose(R.fixed_knots(CFG), np.linspace(-1, 1, 7)[1:-1], atol=1e-7)
     learn = dataclasses.replace(CFG, learnable_knots=True)
-    layer = R.init_layer(jax.random.PRNGKey(0), 4, 3, learn)
+    layer = R.init_layer(jax.random.PRNGKey(0), 4, 3, learn, norm=True)
     chex.assert_trees_all_close(R.layer_knots(layer, learn),
                                 jnp.broadcast_to(R.fixed_knots(CFG), (4, 5)), atol=1e-6)
 
@@ -69,7 +69,7 @@ def test_fixed_knots_are_the_interior_points_and_learnable_knots_start_there():
 @pytest.mark.parametrize("knots", ["shared", "per-output"])
 def test_learnable_knots_stay_increasing_inside_the_range_when_pushed_together(knots):
     cfg = dataclasses.replace(CFG, learnable_knots=True, knots=knots, learning_rate=0.1)
-    layer = R.init_layer(jax.random.PRNGKey(1), 4, 3, cfg)
+    layer = R.init_layer(jax.random.PRNGKey(1), 4, 3, cfg, norm=True)
     expected = (4, 6) if knots == "shared" else (4, 3, 6)
     chex.assert_shape(layer["knot_logits"], expected)
     centres = jnp.linspace(-0.2, 0.2, 4).reshape((4,) + (1,) * (len(expected) - 1))
@@ -94,7 +94,7 @@ def test_learnable_knots_stay_increasing_inside_the_range_when_pushed_together(k
 @pytest.mark.parametrize("knots", ["shared", "per-output"])
 def test_layer_output_shapes_and_edge_formula(knots):
     cfg = dataclasses.replace(CFG, knots=knots, layer_norm=False)
-    layer = R.init_layer(jax.random.PRNGKey(2), 3, 2, cfg)
+    layer = R.init_layer(jax.random.PRNGKey(2), 3, 2, cfg, norm=False)
     layer = {**layer, "bias": jnp.array([0.5, -1.0])}
     x = jax.random.normal(jax.random.PRNGKey(3), (5, 3))
     y = R.apply_layer(layer, x, cfg)
@@ -119,6 +119,18 @@ def test_layer_norm_keeps_huge_inputs_finite_where_the_powers_overflow_without_i
         finite = all(bool(jnp.isfinite(leaf).all())
                      for leaf in jax.tree_util.tree_leaves((out, grads)))
         assert finite == layer_norm, layer_norm  # x^3 cubed again by the next layer: inf
+
+
+def test_without_the_input_layer_norm_the_network_sees_the_observations_scale():
+    # A LayerNorm over the observation's few features makes the policy blind to its scale:
+    # on PointMass, how far the mass is from the target (docs/tuning.md).
+    x = jax.random.normal(jax.random.PRNGKey(6), (8, 4))
+    for input_norm in (True, False):
+        cfg = dataclasses.replace(CFG, input_layer_norm=input_norm)
+        params = R.init_network(jax.random.PRNGKey(7), 4, 2, 6, cfg)
+        assert [("ln_scale" in params[f"layer{i}"]) for i in range(3)] == [input_norm, True, True]
+        near, far = R.apply_network(params, x, cfg), R.apply_network(params, 3 * x, cfg)
+        assert np.allclose(near, far, atol=1e-5) == input_norm, input_norm
 
 
 def test_parameter_counts_fit_the_paper_budgets_at_width_39_fixed_and_learnable():
@@ -416,17 +428,15 @@ def test_scale_rewards_matches_a_numpy_loop_over_episodes_ending_mid_rollout():
     np.testing.assert_allclose(discounted, running, rtol=1e-5)
 
 
-def test_a_short_learnable_knots_run_moves_the_knots_and_keeps_them_increasing():
-    cfg = dataclasses.replace(ROLLOUT, learnable_knots=True, episode_length=1000,
-                              learning_rate=1e-2, update_epochs=2)
-    trainer = R.make_train(cfg)
-    runner = jax.jit(trainer.init)(jax.random.PRNGKey(2))
-    after, _ = jax.jit(trainer.train_chunk)(runner)
+def test_a_short_learnable_knots_run_moves_the_knots_and_keeps_them_increasing(trukan_run):
+    cfg, runner = trukan_run[:2]
     for net in ("actor", "critic"):
         for name, layer in runner.params[net].items():
-            start = R.layer_knots(layer, trainer.cfg)
-            moved = R.layer_knots(after.params[net][name], trainer.cfg)
-            chex.assert_trees_all_close(start, jnp.broadcast_to(R.fixed_knots(trainer.cfg),
+            fan_in, fan_out = layer["coef"].shape[1:3]  # (seeds, in, out, basis)
+            start = R.layer_knots(R.init_layer(jax.random.PRNGKey(0), fan_in, fan_out, cfg, True),
+                                  cfg)
+            moved = jax.vmap(lambda one: R.layer_knots(one, cfg))(layer)[0]
+            chex.assert_trees_all_close(start, jnp.broadcast_to(R.fixed_knots(cfg),
                                                                 start.shape), atol=1e-6)
             assert float(jnp.abs(moved - start).max()) > 1e-5, (net, name)
             assert bool((jnp.diff(moved, axis=-1) > 0).all()), (net, name)
