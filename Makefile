@@ -35,9 +35,9 @@ RUN_SIZE := --perturb update --num-envs 256 --num-eval-envs 16 --total-steps 131
 endif
 run: install render-libs
 	$(BIN)/python rpo_trukan.py --task $(TASK) $(RUN_SIZE) --run-dir $(RUN_DIR)
-	$(BIN)/python common.py video $(RUN_DIR) -o $(RUN_DIR)/episode.mp4
+	$(BIN)/python analyze.py video $(RUN_DIR) -o $(RUN_DIR)/episode.mp4
 
-# MuJoCo's offscreen renderer (common.py video) needs an EGL: Mesa's (software) on a CPU
+# MuJoCo's offscreen renderer (analyze.py video) needs an EGL: Mesa's (software) on a CPU
 # machine, the NVIDIA driver's on a GPU one. Installed from Debian's packages where missing.
 render-libs:
 	@ldconfig -p | grep -q 'libEGL_mesa\|libEGL_nvidia' || \
@@ -47,7 +47,7 @@ render-libs:
 RUNS ?= $(wildcard runs/*)
 OUT ?= fig.png
 plot: install
-	$(BIN)/python common.py plot $(RUNS) -o $(OUT)
+	$(BIN)/python analyze.py plot $(RUNS) -o $(OUT)
 
 bench: install
 	$(BIN)/python bench.py --trainers --brax --out bench.json
@@ -67,8 +67,8 @@ reproduce: install
 	dir=results/brax_ppo-walk; grep -qs '"env_steps": $(BRAX_STEPS),' $$dir/metrics.jsonl || \
 	  { rm -rf $$dir; $(BIN)/python brax_ppo.py --task walk --total-steps $(BRAX_STEPS) \
 	    --run-dir $$dir; }
-	$(BIN)/python common.py plot results/*-* -o docs/figure2.png
-	$(BIN)/python common.py table --paper-grid results/*-*
+	$(BIN)/python analyze.py plot results/*-* -o docs/figure2.png
+	$(BIN)/python analyze.py table --paper-grid results/*-*
 
 # The CPU grid (README, "Results on a CPU"): the five models and Brax PPO on three small DM
 # Control tasks, 3 seeds each (one vmapped program per model and task; Brax PPO one program
@@ -107,7 +107,7 @@ reproduce-cpu: install
 	  else rm -rf $$dir; $(BIN)/python "$$@" --task $$task $(CPU_RPO) --run-dir $$dir || exit 1; fi; \
 	done; done
 	cells=$$(ls -d $(CPU_RESULTS)/* $(BRAX_RESULTS)/brax_ppo-* | sort -u); \
-	$(BIN)/python common.py plot $$cells -o $(CPU_FIGURE) && $(BIN)/python common.py table $$cells
+	$(BIN)/python analyze.py plot $$cells -o $(CPU_FIGURE) && $(BIN)/python analyze.py table $$cells
 
 clean:
 	rm -rf $(VENV) .pytest_cache

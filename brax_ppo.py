@@ -2,7 +2,7 @@
 
     python brax_ppo.py --task walk --run-dir results/brax_ppo-walk
 
-Writes config.json and metrics.jsonl in the rpo_*.py format, so `python common.py plot` draws
+Writes config.json and metrics.jsonl in the rpo_*.py format, so `python analyze.py plot` draws
 it beside the KAN runs, and bench.py times it. A reference only: the rpo_*.py files do not use
 brax. Brax PPO cannot resume, so a run must fit in one sitting.
 """

@@ -3,13 +3,9 @@
 The vectorised MuJoCo Playground env (auto-reset from a pool of fresh starts, termination
 and truncation flags), observation and reward normalisation, a jitted evaluator, the run
 harness (CLI from a Config, the eval/checkpoint/log loop, resume, sharding, several hosts),
-run directories and logging, atomic checkpoints, the Figure-2-style plot and the table, and
-what a trained policy looks like (its KAN edge functions, a rendered episode).
-
-    python common.py plot runs/a runs/b -o fig.png
-    python common.py table runs/a runs/b
-    python common.py edges runs/a -o edges.png
-    python common.py video runs/a -o episode.mp4
+run directories and logging, atomic checkpoints, and the pictures a run draws at its end
+(the Figure-2-style learning curve, its KAN edge functions). The commands that look at
+finished runs (plot, table, edges, video) are analyze.py, which imports this file.
 """
 
 from __future__ import annotations
@@ -117,7 +113,7 @@ class VecEnv:
         """Reset every env. With stagger, each env's first time limit comes after a random
         number of steps, so envs are spread over the episode instead of in lockstep."""
         key, reset_key, stagger_key = jax.random.split(key, 3)
-        inner = self._resets(reset_key, self.num_envs)
+        inner = self.fresh_states(reset_key, self.num_envs)
         t = jnp.zeros(self.num_envs, jnp.int32)
         if stagger:
             t = jax.random.randint(stagger_key, (self.num_envs,), 0, self.episode_length)
@@ -127,13 +123,17 @@ class VecEnv:
     def refill(self, state: EnvState) -> EnvState:
         """A new pool of pool_size fresh starts, each an env.reset with its own key."""
         key, pool_key = jax.random.split(state.key)
-        return state._replace(key=key, pool=self._resets(pool_key, self.pool_size),
+        return state._replace(key=key, pool=self.fresh_states(pool_key, self.pool_size),
                               used=jnp.zeros((), jnp.int32))
 
-    def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
+    def physics_step(self, inner: Any, action: jax.Array) -> tuple[Any, jax.Array, jax.Array]:
+        """(next states, reward, terminated) of every env, without any reset."""
         with _physics_precision():
-            inner = jax.vmap(self.env.step)(state.inner, action)
-        reward, terminated = _reward_and_termination(inner)
+            inner = jax.vmap(self.env.step)(inner, action)
+        return (inner, *_reward_and_termination(inner))
+
+    def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
+        inner, reward, terminated = self.physics_step(state.inner, action)
         final_obs = _finite(inner.obs)
         t = state.t + 1
         truncated = (t >= self.episode_length) & ~terminated
@@ -162,7 +162,8 @@ class VecEnv:
         )
         return new_state, result
 
-    def _resets(self, key: jax.Array, count: int) -> Any:
+    def fresh_states(self, key: jax.Array, count: int) -> Any:
+        """count fresh env.resets, each with its own key."""
         with _physics_precision():
             return jax.vmap(self.env.reset)(jax.random.split(key, count))
 
@@ -291,8 +292,7 @@ def make_evaluator(env: VecEnv, policy_fn: PolicyFn) -> Callable[[Any, jax.Array
 
     def evaluate(params: Any, key: jax.Array) -> dict:
         key, reset_key = jax.random.split(key)
-        with _physics_precision():
-            inner = jax.vmap(env.env.reset)(jax.random.split(reset_key, env.num_envs))
+        inner = env.fresh_states(reset_key, env.num_envs)
         alive = jnp.ones(env.num_envs, bool)
         totals = jnp.zeros(env.num_envs)
         lengths = jnp.zeros(env.num_envs, jnp.int32)
@@ -302,9 +302,7 @@ def make_evaluator(env: VecEnv, policy_fn: PolicyFn) -> Callable[[Any, jax.Array
             obs = _finite(inner.obs)
             seen = (obs[0], inner.data.qpos[0])
             action = policy_fn(params, obs, step_key)
-            with _physics_precision():
-                inner = jax.vmap(env.env.step)(inner, action)
-            reward, terminated = _reward_and_termination(inner)
+            inner, reward, terminated = env.physics_step(inner, action)
             totals = totals + jnp.where(alive, reward, 0.0)
             lengths = lengths + alive
             alive = alive & ~terminated
@@ -345,6 +343,14 @@ def create_run_dir(run_dir: str | os.PathLike, config: dict) -> Path:
     path.mkdir(parents=True, exist_ok=True)
     (path / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
     return path
+
+
+def read_run_config(run_dir: Path) -> dict:
+    """RUN_DIR/config.json: the flags and what run_config derived from them."""
+    path = run_dir / "config.json"
+    if not path.exists():
+        raise CheckpointError(f"{run_dir} is not a run directory ({path} does not exist)")
+    return json.loads(path.read_text())
 
 
 def append_metrics(run_dir: str | os.PathLike, record: dict) -> None:
@@ -565,15 +571,43 @@ def load_checkpoint(path: str | os.PathLike, like: Any) -> tuple[Any, dict]:
     return with_resume_state(full, tree), header["meta"]
 
 
+def load_run_checkpoint(run_dir: Path, like: Any, model: str) -> tuple[Any, dict]:
+    """RUN_DIR/checkpoint.npz read into like's structure, refused unless `model` wrote it."""
+    path = run_dir / "checkpoint.npz"
+    runner, meta = load_checkpoint(path, like)
+    if meta.get("model") != model:
+        raise CheckpointError(f"checkpoint {path} is from {meta.get('model')}, not {model}")
+    return runner, meta
+
+
 # ---------------------------------------------------------------------------------------------
 # Run harness: the host-side loop every rpo_*.py file hands its Config and make_train to
 # ---------------------------------------------------------------------------------------------
 #
-# What it needs of an algorithm file: a frozen Config dataclass whose fields carry their help
-# text (metadata "help", optionally "choices"), and make_train(cfg) -> a Trainer with cfg (the
-# resolved config), env, hidden, model (its name), sizes (parameter counts for config.json),
-# init(key) -> runner, train_chunk(runner) -> (runner, metrics) and evaluate(runner, key) ->
-# metrics; a runner has params, env_state and obs. The harness does not know the network.
+# What it needs of an rpo file (the RPO core's flags, not its network):
+# - PRESETS, {name: {flag: value}}, and a frozen Config dataclass whose fields carry their help
+#   text (metadata "help", optionally "choices"), among them the core's task, preset, seed,
+#   num_seeds, total_steps, num_envs, num_eval_envs, eval_every, unroll_length,
+#   num_minibatches, accumulate, update_epochs, episode_length, min_std, max_std, hidden,
+#   learning_rate and run_dir (validate_flags checks them), and the properties batch_size and
+#   iterations_per_chunk;
+# - make_train(cfg) -> a Trainer with cfg (the resolved config), env (a VecEnv), hidden, model
+#   (its name), sizes ({policy_params, value_params, knot_params} for config.json),
+#   init(key) -> runner, train_chunk(runner) -> (runner, metrics) and evaluate(runner, key)
+#   -> metrics with an "episode";
+# - a runner: a NamedTuple with params ({"actor": ..., "critic": ...}) and obs_stats (an
+#   ObsStats); its MuJoCo states are checkpointed as resume_state;
+# - optionally edge_functions(layer, x, cfg), for edges.png (the KAN files).
+
+CLI_ERRORS = (ValueError, FileNotFoundError, FileExistsError, KeyError, json.JSONDecodeError,
+              CheckpointError, FloatingPointError)
+
+
+def report_error(err: Exception) -> int:
+    """Every command's way out on bad input: one `error:` line on stderr, exit code 2."""
+    print(f"error: {err}", file=sys.stderr)
+    return 2
+
 
 
 def flag(default, help_text: str, **kwargs):
@@ -677,10 +711,7 @@ DERIVED_KEYS = {"model", "algorithm", "hidden", "policy_params", "value_params",
 def resume_config(config_cls: type, run_dir: Path, overrides: dict) -> tuple[Any, str]:
     """(the saved Config of run_dir with the explicitly given flags checked against it, the
     saved model name)."""
-    path = run_dir / "config.json"
-    if not path.exists():
-        raise CheckpointError(f"cannot resume: {path} does not exist")
-    saved = json.loads(path.read_text())
+    saved = read_run_config(run_dir)
     names = {f.name for f in dataclasses.fields(config_cls)}
     if saved.get("model") is None or not set(saved) - DERIVED_KEYS <= names:
         raise CheckpointError(f"cannot resume: {run_dir} was written by another model "
@@ -753,9 +784,22 @@ def seed_sharding(cfg: Any, runner: Any) -> tuple[Any, Any]:
                      f"split over {len(devices)} devices")
 
 
+def steps_per_chunk(cfg: Any) -> int:
+    """Env steps per seed between two evaluations."""
+    return cfg.iterations_per_chunk * cfg.batch_size
+
+
 def num_chunks(cfg: Any) -> int:
     """Chunks of iterations_per_chunk batches (one eval each) that cover total_steps."""
-    return max(1, math.ceil(cfg.total_steps / (cfg.iterations_per_chunk * cfg.batch_size)))
+    return max(1, math.ceil(cfg.total_steps / steps_per_chunk(cfg)))
+
+
+def eval_keys(cfg: Any, chunks_done: int) -> jax.Array:
+    """(num_seeds, 2): the keys of the evaluation after chunks_done chunks, one per seed.
+    The run's evaluations and analyze.py's replay of one use these same keys."""
+    seeds = jnp.arange(cfg.seed, cfg.seed + cfg.num_seeds)
+    keys = jax.vmap(lambda seed: jax.random.PRNGKey(seed + 1_000_003))(seeds)
+    return jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, chunks_done)
 
 
 def init_runners(trainer: Any) -> Any:
@@ -763,6 +807,113 @@ def init_runners(trainer: Any) -> Any:
     cfg = trainer.cfg
     keys = jnp.stack([jax.random.PRNGKey(cfg.seed + s) for s in range(cfg.num_seeds)])
     return jax.jit(jax.vmap(trainer.init))(keys)
+
+
+class RunLog:
+    """A run's records and files: evaluates, checks, checkpoints and logs after each chunk,
+    keeping every record (history) and the last evaluation's episode and state (for the
+    edges picture). Process 0 alone writes."""
+
+    def __init__(self, trainer: Any, run_dir: Path, config: dict, history: list[dict],
+                 evaluate: Callable, sharding: Any, compile_seconds: float, start: float):
+        cfg = trainer.cfg
+        self.cfg, self.run_dir, self.config, self.history = cfg, run_dir, config, history
+        self.evaluate, self.sharding = evaluate, sharding
+        self.compile_seconds, self.start = compile_seconds, start
+        self.writes = is_main_process()
+        done = history[-1]["env_steps"] if history else 0
+        self.progress = Progress(num_chunks(cfg) * steps_per_chunk(cfg), done, cfg.num_seeds)
+        self.episode, self.runner = None, None
+
+    def log(self, *args, **kwargs) -> None:
+        if self.writes:
+            print(*args, **kwargs)
+
+    def record(self, runner: Any, chunks_done: int, metrics: dict, train_seconds: float) -> None:
+        """Evaluate, check, checkpoint and log the state after chunks_done chunks."""
+        cfg, env_steps = self.cfg, chunks_done * steps_per_chunk(self.cfg)
+        eval_start = time.time()
+        keys = put_global(eval_keys(cfg, chunks_done), self.sharding.key)  # like the seeds' keys
+        stats = fetch(self.evaluate(runner, keys))
+        self.episode = stats.pop("episode")
+        timing = {"train_seconds": train_seconds, "eval_seconds": time.time() - eval_start}
+        self.runner = fetch(resume_state(runner))  # what a checkpoint keeps
+        check_finite(metrics, self.runner, env_steps, self.run_dir)
+        sps = self.progress.sps(env_steps)
+        records = [{"seed": cfg.seed + s, "env_steps": env_steps, "wall_time": time.time() - self.start,
+                    "sps": sps, "compile_seconds": self.compile_seconds, **timing,
+                    "learning_rate": cfg.learning_rate, "device": jax.devices()[0].device_kind,
+                    **{k: plain(v[s]) for k, v in {**stats, **metrics}.items()}}
+                   for s in range(cfg.num_seeds)]
+        self.history.extend(records)
+        if self.writes:
+            save_checkpoint(self.run_dir / "checkpoint.npz", self.runner,
+                            {"env_steps": env_steps, "model": self.config["model"],
+                             "config": dataclasses.asdict(cfg), "metrics": self.history})
+            for record in records:
+                append_metrics(self.run_dir, record)
+        self.log(self.progress.line(env_steps, records), flush=True)
+        if cfg.num_seeds > 1:
+            for record in records:
+                self.log(f"    seed {record['seed']}: eval return {record['eval_return_mean']:.2f}"
+                         f" ± {record['eval_return_std']:.2f} over its episodes")
+
+
+def open_run(trainer: Any, runner: Any, resume: bool) -> tuple[Any, Path, dict, list[dict]]:
+    """(runner, run dir, config.json's dict, the records so far): a new run directory, or
+    with resume the run's checkpoint and its records."""
+    cfg, config = trainer.cfg, run_config(trainer)
+    if resume:
+        run_dir = Path(cfg.run_dir)
+        runner, meta = load_run_checkpoint(run_dir, runner, config["model"])
+        if is_main_process():
+            write_metrics(run_dir, meta["metrics"])
+        return runner, run_dir, config, meta["metrics"]
+    if is_main_process():
+        return runner, create_run_dir(cfg.run_dir or default_run_dir(trainer), config), config, []
+    return runner, Path(cfg.run_dir), config, []
+
+
+def header_lines(trainer: Any, config: dict, run_dir: Path, done_chunks: int | None) -> list[str]:
+    """What the run is: its model, sizes, batch, chunks, devices and run dir."""
+    cfg, chunks, resume = trainer.cfg, num_chunks(trainer.cfg), done_chunks is not None
+    knots = f" (knots {config['knot_params']:,} of them)" if config["knot_params"] else ""
+    return [f"{config['model']} ({config['algorithm']}.py) on {trainer.env.name}: hidden "
+            f"{trainer.hidden}, policy {config['policy_params']:,} params, value "
+            f"{config['value_params']:,} params" + knots,
+            f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs x {cfg.unroll_length} steps per "
+            f"batch; {chunks} chunks of {steps_per_chunk(cfg):,} steps = "
+            f"{chunks * steps_per_chunk(cfg):,} steps per seed on {jax.device_count()} device(s); "
+            f"run dir {run_dir}" + (f"; resuming after chunk {done_chunks}" if resume else "")]
+
+
+def compile_programs(trainer: Any, runner: Any, sharding: Any, replicated: Any):
+    """(train_chunk, evaluate), both vmapped over the seeds, jitted for these shardings and
+    compiled ahead of the loop (so the first chunk's time is training, not compiling)."""
+    train_chunk = jax.jit(jax.vmap(trainer.train_chunk), out_shardings=(sharding, replicated)
+                          ).lower(runner).compile()
+    keys = put_global(eval_keys(trainer.cfg, 0), sharding.key)
+    evaluate = jax.jit(jax.vmap(trainer.evaluate), out_shardings=replicated
+                       ).lower(runner, keys).compile()
+    return train_chunk, evaluate
+
+
+def finish_run(trainer: Any, run: RunLog) -> None:
+    """The closing line, the learning curve and (KAN models) seed 0's edges on its last
+    evaluation episode."""
+    history = run.history
+    first, last = (np.mean([r["eval_return_mean"] for r in history if r["env_steps"] == s])
+                   for s in (history[0]["env_steps"], history[-1]["env_steps"]))
+    run.log(f"eval return {first:.2f} at step {history[0]['env_steps']:,} -> {last:.2f} at step "
+            f"{history[-1]['env_steps']:,}" + (" (mean over seeds)" if trainer.cfg.num_seeds > 1 else ""))
+    if run.writes:
+        plot_runs([str(run.run_dir)], run.run_dir / "learning_curve.png")
+        module = algorithm_module(trainer)
+        if hasattr(module, "edge_functions") and run.episode is not None:
+            write_edges(module, trainer, seed_slice(run.runner.params),
+                        seed_slice(run.runner.obs_stats), seed_slice(run.episode),
+                        run.run_dir / "edges.png")
+    run.log(f"done in {format_seconds(time.time() - run.start)}; wrote {run.run_dir}")
 
 
 def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
@@ -773,104 +924,23 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
     metrics so far), so it ends exactly as if uninterrupted. In a multi-host run every
     process computes and process 0 alone writes files and console lines.
     """
-    cfg = trainer.cfg
-    main = is_main_process()
-    log = print if main else (lambda *args, **kwargs: None)
-    seeds = [cfg.seed + s for s in range(cfg.num_seeds)]
-    runner = init_runners(trainer)
-    config = run_config(trainer)
-    history: list[dict] = []
-    if resume:
-        run_dir = Path(cfg.run_dir)
-        runner, meta = load_checkpoint(run_dir / "checkpoint.npz", runner)
-        if meta.get("model") != config["model"]:
-            raise CheckpointError(f"checkpoint {run_dir / 'checkpoint.npz'} is from "
-                                  f"{meta.get('model')}, not {config['model']}")
-        history = meta["metrics"]
-        if main:
-            write_metrics(run_dir, history)
-    elif main:
-        run_dir = create_run_dir(cfg.run_dir or default_run_dir(trainer), config)
-    else:
-        run_dir = Path(cfg.run_dir)
-    steps_per_chunk = cfg.iterations_per_chunk * cfg.batch_size
-    done_chunks = history[-1]["env_steps"] // steps_per_chunk if history else 0
-    chunks = num_chunks(cfg)
-    total = chunks * steps_per_chunk
-    log(f"{config['model']}-RPO on {trainer.env.name}: hidden {trainer.hidden}, policy "
-        f"{config['policy_params']:,} params, value {config['value_params']:,} params"
-        + (f" (knots {config['knot_params']:,} of them)" if config["knot_params"] else ""))
-    log(f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs x {cfg.unroll_length} steps per batch; "
-        f"{chunks} chunks of {steps_per_chunk:,} steps = {total:,} steps per seed on "
-        f"{jax.device_count()} device(s); run dir {run_dir}"
-        + (f"; resuming after chunk {done_chunks}" if resume else ""))
-
-    sharding, replicated = seed_sharding(cfg, runner)
+    runner, run_dir, config, history = open_run(trainer, init_runners(trainer), resume)
+    done_chunks = history[-1]["env_steps"] // steps_per_chunk(trainer.cfg) if history else 0
+    if is_main_process():
+        print("\n".join(header_lines(trainer, config, run_dir, done_chunks if resume else None)))
+    sharding, replicated = seed_sharding(trainer.cfg, runner)
     runner = put_global(runner, sharding)
-    eval_keys = jnp.stack([jax.random.PRNGKey(s + 1_000_003) for s in seeds])
-
-    def chunk_eval_keys(chunks_done: int):
-        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, chunks_done)
-        return put_global(keys, sharding.key)  # laid out like the seeds' own keys
-
     start = time.time()
-    train_chunk = jax.jit(jax.vmap(trainer.train_chunk), out_shardings=(sharding, replicated)
-                          ).lower(runner).compile()
-    evaluate = jax.jit(jax.vmap(trainer.evaluate), out_shardings=replicated
-                       ).lower(runner, chunk_eval_keys(0)).compile()
-    compile_seconds = time.time() - start
-    log(f"compiled in {compile_seconds:.1f}s")
-
-    progress = Progress(total, done_chunks * steps_per_chunk, cfg.num_seeds)
-
-    latest = {}  # the last evaluation's recorded episodes and state, for edges.png
-
-    def evaluate_and_save(runner, chunks_done: int, metrics: dict, train_seconds: float):
-        """Evaluate, check, checkpoint and log the state after chunks_done chunks."""
-        env_steps = chunks_done * steps_per_chunk
-        eval_start = time.time()
-        stats = fetch(evaluate(runner, chunk_eval_keys(chunks_done)))
-        latest["episode"] = stats.pop("episode")
-        timing = {"train_seconds": train_seconds, "eval_seconds": time.time() - eval_start}
-        host_runner = latest["runner"] = fetch(resume_state(runner))  # what a checkpoint keeps
-        check_finite(metrics, host_runner, env_steps, run_dir)
-        sps = progress.sps(env_steps)
-        records = [{"seed": seed, "env_steps": env_steps, "wall_time": time.time() - start,
-                    "sps": sps, "compile_seconds": compile_seconds, **timing,
-                    "learning_rate": cfg.learning_rate, "device": jax.devices()[0].device_kind,
-                    **{k: plain(v[s]) for k, v in {**stats, **metrics}.items()}}
-                   for s, seed in enumerate(seeds)]
-        history.extend(records)
-        if main:
-            save_checkpoint(run_dir / "checkpoint.npz", host_runner,
-                            {"env_steps": env_steps, "model": config["model"],
-                             "config": dataclasses.asdict(cfg), "metrics": history})
-            for record in records:
-                append_metrics(run_dir, record)
-        log(progress.line(env_steps, records), flush=True)
-        if cfg.num_seeds > 1:
-            for record in records:
-                log(f"    seed {record['seed']}: eval return {record['eval_return_mean']:.2f}"
-                    f" ± {record['eval_return_std']:.2f} over its episodes")
-
+    train_chunk, evaluate = compile_programs(trainer, runner, sharding, replicated)
+    run = RunLog(trainer, run_dir, config, history, evaluate, sharding, time.time() - start, start)
+    run.log(f"compiled in {run.compile_seconds:.1f}s")
     if not history:  # the untrained policy: every curve and table starts at step 0
-        evaluate_and_save(runner, 0, {}, 0.0)
-    for chunk in range(done_chunks, chunks):
+        run.record(runner, 0, {}, 0.0)
+    for chunk in range(done_chunks, num_chunks(trainer.cfg)):
         chunk_start = time.time()
         runner, metrics = train_chunk(runner)
-        evaluate_and_save(runner, chunk + 1, fetch(metrics), time.time() - chunk_start)
-    first, last = (np.mean([r["eval_return_mean"] for r in history if r["env_steps"] == s])
-                   for s in (history[0]["env_steps"], history[-1]["env_steps"]))
-    log(f"eval return {first:.2f} at step {history[0]['env_steps']:,} -> {last:.2f} at step "
-        f"{history[-1]['env_steps']:,}" + (" (mean over seeds)" if cfg.num_seeds > 1 else ""))
-    if main:
-        plot_runs([str(run_dir)], run_dir / "learning_curve.png")
-        module = algorithm_module(trainer)
-        if hasattr(module, "edge_functions") and latest:  # seed 0 on its last eval episode
-            write_edges(module, trainer, seed_slice(latest["runner"].params),
-                        seed_slice(latest["runner"].obs_stats), seed_slice(latest["episode"]),
-                        run_dir / "edges.png")
-    log(f"done in {format_seconds(time.time() - start)}; wrote {run_dir}")
+        run.record(runner, chunk + 1, fetch(metrics), time.time() - chunk_start)
+    finish_run(trainer, run)
     return runner, run_dir
 
 
@@ -887,16 +957,11 @@ def run_main(config_cls: type, make_train: Callable[[Any], Any], description: st
                 raise ValueError("--distributed needs --run-dir (or --resume) on a filesystem "
                                  "that every host sees")
             init_distributed()
-        saved_model = None
-        if resume:
-            cfg, saved_model = resume_config(config_cls, Path(resume), given)
-        trainer = make_train(cfg)
-        if saved_model not in (None, trainer.model):
-            raise CheckpointError(f"cannot resume: {resume} holds a {saved_model} run")
-        train(trainer, resume=bool(resume))
-    except (ValueError, FileExistsError, CheckpointError, FloatingPointError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        if resume:  # the saved flags; the checkpoint's model is checked when it is read
+            cfg = resume_config(config_cls, Path(resume), given)[0]
+        train(make_train(cfg), resume=bool(resume))
+    except CLI_ERRORS as err:
+        return report_error(err)
     return 0
 
 
@@ -910,7 +975,7 @@ def load_runs(run_dirs: list[str]) -> dict[tuple[str, str], list[list[dict]]]:
     without a seed takes its run's."""
     runs: dict[tuple[str, str], list[list[dict]]] = {}
     for run_dir in run_dirs:
-        config = json.loads((Path(run_dir) / "config.json").read_text())
+        config = read_run_config(Path(run_dir))
         records = [{"seed": config.get("seed"), **r} for r in read_metrics(run_dir)]
         runs.setdefault((config.get("task", "?"), config.get("model", "?")), []).append(records)
     return runs
@@ -950,7 +1015,7 @@ def plot_runs(run_dirs: list[str], out: str | os.PathLike) -> None:
 
     runs = load_runs(run_dirs)
     curves = seed_curves(runs)
-    tasks = sorted({task for task, _ in curves}, key=_task_order)
+    tasks = sorted({task for task, _ in curves}, key=task_order)
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         models = sorted(model for curve_task, model in curves if curve_task == task)
@@ -967,7 +1032,7 @@ def plot_runs(run_dirs: list[str], out: str | os.PathLike) -> None:
         title = HUMANOID_TASKS.get(task, task)
         if len(models) == 1:
             seeds = len(curves[(task, models[0])])
-            title = f"{models[0]}-RPO on {title}, {seeds} seed{'s' * (seeds > 1)}"
+            title = f"{models[0]} on {title}, {seeds} seed{'s' * (seeds > 1)}"
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("environment steps (millions)")
         ax.set_ylabel("eval episode return (deterministic policy)")
@@ -987,78 +1052,7 @@ def episode_range(records: list[dict], length: int) -> tuple[np.ndarray, np.ndar
     return np.array(low, float), np.array(high, float)
 
 
-PAPER_MODELS = ("TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN")
-
-
-def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
-    """A markdown table per task, a row per model: eval return at the last eval and at each
-    seed's peak (mean over seeds, min - max over them), seeds, steps reached (at which every
-    seed has an eval), training steps/s, wall time and the cards that ran it. With
-    paper_grid, the paper's cells that have no run say "not run yet"."""
-    runs = load_runs(run_dirs)
-    curves = seed_curves(runs)
-    cells = set(curves)
-    if paper_grid:
-        cells |= {(task, model) for task in HUMANOID_TASKS for model in PAPER_MODELS}
-        cells |= {(task, "MLP") for task in HUMANOID_TASKS}  # rpo_mlp.py: our control
-        cells.add(("walk", "Brax-PPO"))  # brax_ppo.py: Playground's own PPO on HumanoidWalk
-    tables = []
-    for task in sorted({task for task, _ in cells}, key=_task_order):
-        lines = [f"#### {HUMANOID_TASKS.get(task, task)}", "",
-                 "| model | last eval return | peak eval return | seeds | steps reached | "
-                 "train steps/s | wall time | card |", "| --- |" + " --- |" * 7]
-        for model in sorted(model for cell_task, model in cells if cell_task == task):
-            if (task, model) not in curves:
-                lines.append(f"| {model} |{' not run yet |' * 7}")
-                continue
-            seeds = curves[(task, model)]
-            steps = aggregate(seeds)[0]
-            last = [returns[len(steps) - 1] for _, returns in seeds]
-            peak = [returns[:len(steps)].max() for _, returns in seeds]
-            lines.append(f"| {model} | {_mean_and_range(last)} | {_mean_and_range(peak)} | "
-                         f"{len(seeds)} | {steps[-1] / 1e6:.2f}M | "
-                         f"{_train_rate(runs[(task, model)])} | "
-                         f"{_wall_time(runs[(task, model)])} | "
-                         f"{run_cards(runs[(task, model)]) or 'not recorded'} |")
-        tables.append("\n".join(lines))
-    return "\n\n".join(tables)
-
-
-def _mean_and_range(values: list[float]) -> str:
-    mean = f"{np.mean(values):.1f}"
-    return mean if len(values) == 1 else f"{mean} ({min(values):.1f} - {max(values):.1f})"
-
-
-def _train_rate(runs_of_key: list[list[dict]]) -> str:
-    """Median over eval intervals of env steps per training second (all seeds a program
-    trains together; for Brax PPO, one seed per program, the rate brax_ppo.py logs)."""
-    rates = []
-    for run in runs_of_key:
-        seeds = len({r["seed"] for r in run})
-        by_step = {r["env_steps"]: r for r in run}  # the seeds of one eval share its timing
-        previous = 0
-        for steps, record in sorted(by_step.items()):
-            if record.get("train_seconds"):
-                rates.append(seeds * (steps - previous) / record["train_seconds"])
-            elif "train_seconds" not in record and record.get("sps") and steps:
-                rates.append(record["sps"])
-            previous = steps
-    return f"{np.median(rates):,.0f}" if rates else "not recorded"
-
-
-def _wall_time(runs_of_key: list[list[dict]]) -> str:
-    """Compile, training and evaluation of every seed: the programs' wall times summed."""
-    times = [max(r["wall_time"] for r in run) for run in runs_of_key
-             if all("wall_time" in r for r in run)]
-    return format_seconds(sum(times)) if len(times) == len(runs_of_key) else "not recorded"
-
-
-def run_cards(runs_of_key: list[list[dict]]) -> str:
-    """The devices named in these runs' metrics records, joined (older runs name none)."""
-    return " + ".join(sorted({r["device"] for run in runs_of_key for r in run if "device" in r}))
-
-
-def _task_order(task: str):
+def task_order(task: str):
     order = list(HUMANOID_TASKS)
     return (order.index(task) if task in order else len(order), task)
 
@@ -1073,45 +1067,9 @@ def algorithm_module(trainer: Any):
     return sys.modules[type(trainer.cfg).__module__]
 
 
-def run_module(run_dir: Path):
-    """The rpo_*.py module that wrote a run directory (config.json names it)."""
-    import importlib
-
-    path = run_dir / "config.json"
-    if not path.exists():
-        raise CheckpointError(f"{run_dir} is not a run directory ({path} does not exist)")
-    algorithm = json.loads(path.read_text()).get("algorithm")
-    if algorithm is None:
-        raise CheckpointError(f"{path} does not name the rpo file that wrote it")
-    return importlib.import_module(algorithm)
-
-
-def load_trained(run_dir: str | os.PathLike, **overrides) -> tuple[Any, Any]:
-    """(trainer, runner) of a run directory's checkpoint, the runner's env states left as
-    shapes (only the parameters and statistics are read). `overrides` replace flags that
-    only shape the rebuilt trainer (num_eval_envs)."""
-    run_dir = Path(run_dir)
-    module = run_module(run_dir)
-    cfg, saved_model = resume_config(module.Config, run_dir, {})
-    trainer = module.make_train(dataclasses.replace(cfg, **overrides))
-    like = jax.eval_shape(lambda: init_runners(trainer))
-    runner, meta = load_checkpoint(run_dir / "checkpoint.npz", like)
-    if meta.get("model") != saved_model:
-        raise CheckpointError(f"{run_dir / 'checkpoint.npz'} is from {meta.get('model')}, "
-                              f"config.json says {saved_model}")
-    return trainer, runner
-
-
 def seed_slice(tree: Any, seed: int = 0) -> Any:
     """One seed's part of a tree whose leaves carry the seed axis first."""
     return jax.tree_util.tree_map(lambda x: x[seed], tree)
-
-
-def evaluation_episode(trainer: Any, runner: Any, seed: int = 0) -> dict:
-    """One deterministic evaluation episode of seed index `seed`: obs, qpos, length."""
-    params, stats = seed_slice(runner.params, seed), seed_slice(runner.obs_stats, seed)
-    evaluate = jax.jit(lambda p, s, k: trainer.evaluate(runner._replace(params=p, obs_stats=s), k))
-    return jax.device_get(evaluate(params, stats, jax.random.PRNGKey(1_000_003))["episode"])
 
 
 def edge_curves(module: Any, actor: dict, stats: ObsStats, obs: jax.Array, cfg: Any,
@@ -1191,133 +1149,4 @@ def write_edges(module: Any, trainer: Any, params: dict, stats: ObsStats, episod
     """edges.png of one seed's actor on one recorded evaluation episode."""
     obs = episode["obs"][:max(int(episode["length"]), 1)]
     curves = edge_curves(module, params["actor"], stats, obs, trainer.cfg)
-    plot_edges(curves, out, f"{trainer.model}-RPO on {trainer.env.name}", top)
-
-
-def render_frames(trainer: Any, qpos: np.ndarray, width: int, height: int,
-                  camera: int | str) -> list[np.ndarray]:
-    """RGB frames of the env's model at each qpos, printing frames done and frames/s."""
-    import mujoco
-
-    model = trainer.env.env.mj_model
-    model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
-    model.vis.global_.offheight = max(model.vis.global_.offheight, height)
-    data = mujoco.MjData(model)
-    frames, start = [], time.time()
-    with mujoco.Renderer(model, height, width) as renderer:
-        for n, q in enumerate(qpos, 1):
-            data.qpos[:] = q
-            mujoco.mj_forward(model, data)
-            renderer.update_scene(data, camera=camera)
-            frames.append(renderer.render())
-            if n % 100 == 0 or n == len(qpos):
-                print(f"rendered {n}/{len(qpos)} frames, {n / (time.time() - start):.1f} "
-                      "frames/s", flush=True)
-    return frames
-
-
-def write_video(frames: list[np.ndarray], out: Path, fps: float) -> Path:
-    """mp4 through ffmpeg (on PATH, or imageio-ffmpeg's); a gif beside it where there is none."""
-    import shutil
-    import subprocess
-
-    ffmpeg = shutil.which("ffmpeg")
-    if ffmpeg is None:
-        try:
-            import imageio_ffmpeg
-
-            ffmpeg = imageio_ffmpeg.get_ffmpeg_exe()
-        except (ImportError, RuntimeError):
-            ffmpeg = None
-    if ffmpeg is None or out.suffix == ".gif":
-        from PIL import Image
-
-        out = out.with_suffix(".gif")
-        images = [Image.fromarray(f) for f in frames]
-        images[0].save(out, save_all=True, append_images=images[1:], loop=0,
-                       duration=max(20, round(1000 / fps)))
-        return out
-    height, width, _ = frames[0].shape
-    command = [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
-               "-s", f"{width}x{height}", "-r", f"{fps:g}", "-i", "-", "-pix_fmt", "yuv420p",
-               "-vcodec", "libx264", str(out)]
-    subprocess.run(command, input=np.stack(frames).tobytes(), check=True)
-    return out
-
-
-def edges_command(args: argparse.Namespace) -> str:
-    module = run_module(Path(args.run_dir))
-    if not hasattr(module, "edge_functions"):
-        raise CheckpointError(f"{args.run_dir} is a {module.__name__}.py run: its network has "
-                              "no edge functions to draw (an MLP's units are not univariate)")
-    trainer, runner = load_trained(args.run_dir, num_eval_envs=1)
-    episode = evaluation_episode(trainer, runner)
-    write_edges(module, trainer, seed_slice(runner.params), seed_slice(runner.obs_stats),
-                episode, args.out, args.top)
-    return f"wrote {args.out}"
-
-
-def video_command(args: argparse.Namespace) -> str:
-    if args.width % 2 or args.height % 2:
-        raise ValueError(f"--width and --height must be even (H.264), got {args.width}x{args.height}")
-    trainer, runner = load_trained(args.run_dir, num_eval_envs=1)
-    episode = evaluation_episode(trainer, runner)
-    qpos = episode["qpos"][:max(min(int(episode["length"]), args.steps), 1)]
-    camera = args.camera
-    if camera is None:  # the model's first camera (DM Control's track the body), else free
-        camera = 0 if trainer.env.env.mj_model.ncam else -1
-    elif camera.lstrip("-").isdigit():
-        camera = int(camera)
-    frames = render_frames(trainer, qpos, args.width, args.height, camera)
-    written = write_video(frames, Path(args.out), 1.0 / trainer.env.env.dt)
-    return f"wrote {written} ({len(frames)} frames, {args.width}x{args.height})"
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    commands = parser.add_subparsers(dest="command", required=True)
-    plot = commands.add_parser("plot", help="eval return vs env steps from run directories")
-    plot.add_argument("run_dirs", nargs="+", help="run directories with config.json and metrics.jsonl")
-    plot.add_argument("-o", "--out", default="fig.png", help="output PNG (default fig.png)")
-    table = commands.add_parser("table", help="markdown table of last and peak eval return")
-    table.add_argument("run_dirs", nargs="*", help="run directories with config.json and metrics.jsonl")
-    table.add_argument("--paper-grid", action="store_true",
-                       help="also list the paper's tasks x models that have no run (not run yet)")
-    edges = commands.add_parser("edges", help="the actor's first-layer edge functions of a run "
-                                              "(KAN models) as a PNG")
-    edges.add_argument("run_dir", help="run directory with config.json and checkpoint.npz")
-    edges.add_argument("-o", "--out", default="edges.png", help="output PNG (default edges.png)")
-    edges.add_argument("--top", type=int, default=16, help="edges to draw, most important first")
-    video = commands.add_parser("video", help="render one deterministic evaluation episode")
-    video.add_argument("run_dir", help="run directory with config.json and checkpoint.npz")
-    video.add_argument("-o", "--out", default="episode.mp4",
-                       help="output .mp4 (.gif where no ffmpeg is found, or if asked for)")
-    video.add_argument("--steps", type=int, default=EPISODE_LENGTH, help="env steps to render")
-    video.add_argument("--width", type=int, default=480, help="frame width (even)")
-    video.add_argument("--height", type=int, default=360, help="frame height (even)")
-    video.add_argument("--camera", default=None,
-                       help="camera name or id (default: the model's first camera, else free)")
-    args = parser.parse_args(argv)
-    try:
-        if args.command in ("edges", "video"):
-            if args.command == "edges" and args.top < 1:
-                parser.error(f"--top must be positive, got {args.top}")
-            if args.command == "video" and min(args.steps, args.width, args.height) < 1:
-                parser.error("--steps, --width and --height must be positive")
-            print((edges_command if args.command == "edges" else video_command)(args))
-            return 0
-        if args.command == "table":
-            if not (args.run_dirs or args.paper_grid):
-                parser.error("table needs run directories (or --paper-grid)")
-            print(results_table(args.run_dirs, args.paper_grid))
-            return 0
-        plot_runs(args.run_dirs, args.out)
-    except (FileNotFoundError, KeyError, json.JSONDecodeError, ValueError, CheckpointError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(f"wrote {args.out}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    plot_edges(curves, out, f"{trainer.model} on {trainer.env.name}", top)

@@ -213,7 +213,7 @@ def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
 
 
 def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
-    """One layer's edges for `common.py edges`: x (B, I) its inputs -> the values the edges
+    """One layer's edges for `analyze.py edges`: x (B, I) its inputs -> the values the edges
     see (after the LayerNorm, if any) and phi, a function (G, I) -> (G, I, O) evaluating
     every phi_io(u) = w_io silu(u) + s_io sum_f c_iof B_f(u), with the grid points."""
     u = layer_norm(x, layer["ln_scale"], layer["ln_bias"]) if cfg.layer_norm else x

@@ -242,7 +242,7 @@ def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
 
 
 def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
-    """One layer's edges for `common.py edges`: x (B, I) its inputs -> the values the edges
+    """One layer's edges for `analyze.py edges`: x (B, I) its inputs -> the values the edges
     see (after the LayerNorm, if any) and phi, a function (G, I) -> (G, I, O) evaluating
     every phi_io(u) = sum_g A_iog sin(w_g u + p_ig) (the bias belongs to the node)."""
     u = layer_norm(x, layer["ln_scale"], layer["ln_bias"]) if cfg.layer_norm else x

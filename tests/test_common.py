@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import analyze
 import common
+from conftest import SMALL_RUN
 
 
 def test_env_outputs_have_the_documented_shapes_and_dtypes(cartpole):
@@ -236,7 +239,7 @@ def test_plot_command_writes_a_png_from_two_fake_runs(tmp_path):
     _fake_run(tmp_path / "b", "TruKAN-Fixed", 1, 5.0)
     _fake_run(tmp_path / "c", "KAN", 0, 2.0)
     out = tmp_path / "fig.png"
-    result = subprocess.run([sys.executable, str(common.__file__), "plot", str(tmp_path / "a"),
+    result = subprocess.run([sys.executable, str(analyze.__file__), "plot", str(tmp_path / "a"),
                              str(tmp_path / "b"), str(tmp_path / "c"), "-o", str(out)],
                             capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
@@ -261,7 +264,7 @@ def test_a_one_seed_curve_is_shaded_over_its_evaluation_episodes(tmp_path):
 
 
 def test_plot_command_fails_cleanly_on_a_missing_run(tmp_path):
-    result = subprocess.run([sys.executable, str(common.__file__), "plot", str(tmp_path / "x"),
+    result = subprocess.run([sys.executable, str(analyze.__file__), "plot", str(tmp_path / "x"),
                              "-o", str(tmp_path / "f.png")], capture_output=True, text=True)
     assert result.returncode == 2 and "error:" in result.stderr and "Traceback" not in result.stderr
 
@@ -273,7 +276,7 @@ def test_table_command_gives_last_and_peak_return_seeds_and_steps(tmp_path):
         (tmp_path / "b" / "metrics.jsonl").read_text().replace('"eval_return_mean": 55.0',
                                                                 '"eval_return_mean": 1.0'))
     _fake_run(tmp_path / "c", "KAN", 0, 2.0)
-    result = subprocess.run([sys.executable, str(common.__file__), "table",
+    result = subprocess.run([sys.executable, str(analyze.__file__), "table",
                              *(str(tmp_path / n) for n in "abc")], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     rows = result.stdout.strip().splitlines()
@@ -296,7 +299,7 @@ def test_table_gives_training_steps_per_second_and_wall_time_of_both_record_kind
     for steps, sps in ((0, 0.0), (500, 90.0), (1000, 300.0), (1500, 310.0)):
         common.append_metrics(brax, {"seed": 0, "env_steps": steps, "eval_return_mean": 2.0,
                                      "sps": sps, "wall_time": 10.0 + steps / 10})
-    rows = common.results_table([str(rpo), str(brax)]).splitlines()
+    rows = analyze.results_table([str(rpo), str(brax)]).splitlines()
     # rpo: 1000, 500 and 2000 steps/s, median 1000, ended at 3060 s; brax: median of 90, 300, 310
     assert rows[4] == "| Brax-PPO | 2.0 | 2.0 | 1 | 0.00M | 300 | 2m40s | not recorded |"
     assert rows[5] == ("| MLP | 1.0 (1.0 - 1.0) | 1.0 (1.0 - 1.0) | 2 | 0.00M | 1,000 | 51m00s |"
@@ -307,7 +310,7 @@ def test_table_names_the_card_and_marks_the_paper_cells_without_a_run(tmp_path):
     _fake_run(tmp_path / "a", "SineKAN", 0, 0.0)
     metrics = tmp_path / "a" / "metrics.jsonl"
     metrics.write_text(metrics.read_text().replace('"seed": 0', '"seed": 0, "device": "H9"'))
-    text = common.results_table([str(tmp_path / "a")], paper_grid=True)
+    text = analyze.results_table([str(tmp_path / "a")], paper_grid=True)
     tables = text.split("\n\n#### ")
     assert [t.splitlines()[0].strip("# ") for t in tables] == [
         "HumanoidStand", "HumanoidWalk", "HumanoidRun"]
@@ -318,17 +321,40 @@ def test_table_names_the_card_and_marks_the_paper_cells_without_a_run(tmp_path):
     assert sum("not run yet" in row for row in rows) == 15
 
 
-def test_table_without_runs_or_paper_grid_is_an_error():
-    result = subprocess.run([sys.executable, str(common.__file__), "table"],
-                            capture_output=True, text=True)
-    assert result.returncode == 2 and "--paper-grid" in result.stderr
+@pytest.mark.parametrize("args, message", [
+    (["table"], "table needs run directories (or --paper-grid)"),
+    (["edges", "runs/x", "--top", "0"], "--top must be positive"),
+    (["video", "runs/x", "--steps", "0"], "--steps, --width and --height must be positive"),
+    (["plot", "runs/x", "--bogus"], "unrecognized arguments: --bogus"),
+])
+def test_bad_analysis_input_is_one_error_line_and_exit_2_as_in_training(args, message, capsys):
+    try:
+        code = analyze.main(args)
+    except SystemExit as exit_info:  # argparse's own errors, as rpo_*.py's (OneLineParser)
+        code = exit_info.code
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0]
+
+
+def test_an_rpo_file_and_common_copied_alone_train_and_draw_their_pictures(tmp_path):
+    root = Path(common.__file__).parent
+    for name in ("rpo_trukan.py", "common.py"):
+        (tmp_path / name).write_bytes((root / name).read_bytes())
+    flags = [f"--{k.replace('_', '-')}={v}" for k, v in SMALL_RUN.items()]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    result = subprocess.run([sys.executable, "rpo_trukan.py", *flags, "--hidden=4",
+                             "--run-dir=run"], cwd=tmp_path, env=env, capture_output=True,
+                            text=True)
+    assert result.returncode == 0, result.stderr[-2000:]
+    for picture in ("learning_curve.png", "edges.png"):
+        assert (tmp_path / "run" / picture).stat().st_size > 10_000
 
 
 def test_readme_shows_the_table_of_the_committed_cpu_grid():
     root = Path(common.__file__).parent
     runs = sorted(str(p) for p in (root / "results" / "cpu").iterdir())
     assert len(runs) == 3 * (5 + 3)  # 3 tasks x (5 RPO models, Brax PPO's 3 one-seed runs)
-    table = common.results_table(runs)
+    table = analyze.results_table(runs)
     assert table.count("| 3 | 0.31M |") == 3 * 6  # every cell: 3 seeds, the whole budget
     assert table in (root / "README.md").read_text()
 
@@ -341,7 +367,7 @@ def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_r
     page = (root / "docs" / "tuning.md").read_text()
     assert ablation_table.main() == 0
     assert capsys.readouterr().out.strip() in page
-    parity = common.results_table([str(p) for p in sorted((root / "results" / "cpu-brax").iterdir())])
+    parity = analyze.results_table([str(p) for p in sorted((root / "results" / "cpu-brax").iterdir())])
     for row in parity.splitlines():
         if row.startswith("| MLP |"):  # MLP-RPO --preset brax: last return and its seeds' range
             assert row.split(" | ")[1] in page, row

@@ -1,5 +1,5 @@
 """What a trained policy looks like: each KAN file's edge functions against numpy on layers set
-by hand, the importance ranking, and `common.py edges` / `video` on a short real run."""
+by hand, the importance ranking, and `analyze.py edges` / `video` on a short real run."""
 
 import dataclasses
 import json
@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import analyze
 import common
 import rpo_kan
 import rpo_sinekan
@@ -101,16 +102,19 @@ def test_every_kan_run_ends_with_an_edges_png_and_the_command_draws_one(short_ru
                                                                          capsys):
     assert (short_run / "edges.png").stat().st_size > 10_000
     out = tmp_path / "edges.png"
-    assert common.main(["edges", str(short_run), "-o", str(out), "--top", "4"]) == 0
+    assert analyze.main(["edges", str(short_run), "-o", str(out), "--top", "4"]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
     assert f"wrote {out}" in capsys.readouterr().out
+    # the command replays the run's own last evaluation: the same picture, byte for byte
+    assert analyze.main(["edges", str(short_run), "-o", str(tmp_path / "same.png")]) == 0
+    assert (tmp_path / "same.png").read_bytes() == (short_run / "edges.png").read_bytes()
 
 
 def test_video_renders_the_asked_frames_at_the_asked_size(short_run, tmp_path, capsys):
     import imageio_ffmpeg
 
     out = tmp_path / "episode.mp4"
-    assert common.main(["video", str(short_run), "-o", str(out), "--steps", "12",
+    assert analyze.main(["video", str(short_run), "-o", str(out), "--steps", "12",
                         "--width", "64", "--height", "48"]) == 0
     assert "rendered 12/12 frames" in capsys.readouterr().out
     frames, _ = imageio_ffmpeg.count_frames_and_secs(str(out))
@@ -132,7 +136,7 @@ def test_edges_of_a_missing_foreign_or_mlp_run_is_one_line_and_exit_2(case, shor
         config = {"foreign": {"tool": "other"}, "mlp": {**config, "algorithm": "rpo_mlp"},
                   "no-checkpoint": config}[case]
         (run_dir / "config.json").write_text(json.dumps(config))
-    assert common.main(["edges", str(run_dir), "-o", str(tmp_path / "x.png")]) == 2
+    assert analyze.main(["edges", str(run_dir), "-o", str(tmp_path / "x.png")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: "), err
     assert {"missing": "is not a run directory", "foreign": "does not name the rpo file",
@@ -141,14 +145,14 @@ def test_edges_of_a_missing_foreign_or_mlp_run_is_one_line_and_exit_2(case, shor
 
 
 def test_bad_video_size_is_one_line_and_exit_2(short_run, tmp_path, capsys):
-    assert common.main(["video", str(short_run), "--width", "63"]) == 2
+    assert analyze.main(["video", str(short_run), "--width", "63"]) == 2
     assert capsys.readouterr().err.startswith("error: --width and --height must be even")
 
 
 def test_the_evaluation_records_its_first_episode_from_the_checkpointed_policy(short_run):
-    trainer, runner = common.load_trained(short_run, num_eval_envs=1)
-    assert dataclasses.asdict(trainer.cfg)["hidden"] == 6  # the run's own flags
-    episode = common.evaluation_episode(trainer, runner)
+    trainer, runner, env_steps = analyze.load_trained(short_run, num_eval_envs=1)
+    assert dataclasses.asdict(trainer.cfg)["hidden"] == 6 and env_steps == 128  # the run's own
+    episode = analyze.evaluation_episode(trainer, runner, env_steps)
     chex.assert_shape([episode["obs"], episode["qpos"]], [(1000, 5), (1000, 2)])
     assert int(episode["length"]) == 1000
     assert np.ptp(episode["qpos"], axis=0).min() > 0  # the cart and the pole both move

@@ -1,0 +1,287 @@
+"""The analysis commands: what a researcher looks at after training.
+
+    python analyze.py plot runs/a runs/b -o fig.png    eval return vs env steps
+    python analyze.py table runs/a runs/b              last and peak return per task and model
+    python analyze.py edges runs/a -o edges.png        the actor's first-layer edge functions
+    python analyze.py video runs/a -o episode.mp4      one deterministic evaluation episode
+
+A training run draws its own learning_curve.png and edges.png through common.py, so an rpo
+file copied with common.py alone trains and writes its pictures; this file is the command
+line on top (common never imports it). Every error is one `error:` line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+import common
+from common import CheckpointError
+
+# ---------------------------------------------------------------------------------------------
+# The results table
+# ---------------------------------------------------------------------------------------------
+
+PAPER_MODELS = ("TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN")
+
+
+def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
+    """A markdown table per task, a row per model: eval return at the last eval and at each
+    seed's peak (mean over seeds, min - max over them), seeds, steps reached (at which every
+    seed has an eval), training steps/s, wall time and the cards that ran it. With
+    paper_grid, the paper's cells that have no run say "not run yet"."""
+    runs = common.load_runs(run_dirs)
+    curves = common.seed_curves(runs)
+    cells = set(curves)
+    if paper_grid:
+        cells |= {(task, model) for task in common.HUMANOID_TASKS for model in PAPER_MODELS}
+        cells |= {(task, "MLP") for task in common.HUMANOID_TASKS}  # rpo_mlp.py: our control
+        cells.add(("walk", "Brax-PPO"))  # brax_ppo.py: Playground's own PPO on HumanoidWalk
+    tables = []
+    for task in sorted({task for task, _ in cells}, key=common.task_order):
+        lines = [f"#### {common.HUMANOID_TASKS.get(task, task)}", "",
+                 "| model | last eval return | peak eval return | seeds | steps reached | "
+                 "train steps/s | wall time | card |", "| --- |" + " --- |" * 7]
+        for model in sorted(model for cell_task, model in cells if cell_task == task):
+            if (task, model) not in curves:
+                lines.append(f"| {model} |{' not run yet |' * 7}")
+                continue
+            seeds = curves[(task, model)]
+            steps = common.aggregate(seeds)[0]
+            last = [returns[len(steps) - 1] for _, returns in seeds]
+            peak = [returns[:len(steps)].max() for _, returns in seeds]
+            lines.append(f"| {model} | {_mean_and_range(last)} | {_mean_and_range(peak)} | "
+                         f"{len(seeds)} | {steps[-1] / 1e6:.2f}M | "
+                         f"{_train_rate(runs[(task, model)])} | "
+                         f"{_wall_time(runs[(task, model)])} | "
+                         f"{run_cards(runs[(task, model)]) or 'not recorded'} |")
+        tables.append("\n".join(lines))
+    return "\n\n".join(tables)
+
+
+def _mean_and_range(values: list[float]) -> str:
+    mean = f"{np.mean(values):.1f}"
+    return mean if len(values) == 1 else f"{mean} ({min(values):.1f} - {max(values):.1f})"
+
+
+def _train_rate(runs_of_key: list[list[dict]]) -> str:
+    """Median over eval intervals of env steps per training second (all seeds a program
+    trains together; for Brax PPO, one seed per program, the rate brax_ppo.py logs)."""
+    rates = []
+    for run in runs_of_key:
+        seeds = len({r["seed"] for r in run})
+        by_step = {r["env_steps"]: r for r in run}  # the seeds of one eval share its timing
+        previous = 0
+        for steps, record in sorted(by_step.items()):
+            if record.get("train_seconds"):
+                rates.append(seeds * (steps - previous) / record["train_seconds"])
+            elif "train_seconds" not in record and record.get("sps") and steps:
+                rates.append(record["sps"])
+            previous = steps
+    return f"{np.median(rates):,.0f}" if rates else "not recorded"
+
+
+def _wall_time(runs_of_key: list[list[dict]]) -> str:
+    """Compile, training and evaluation of every seed: the programs' wall times summed."""
+    times = [max(r["wall_time"] for r in run) for run in runs_of_key
+             if all("wall_time" in r for r in run)]
+    return common.format_seconds(sum(times)) if len(times) == len(runs_of_key) else "not recorded"
+
+
+def run_cards(runs_of_key: list[list[dict]]) -> str:
+    """The devices named in these runs' metrics records, joined (older runs name none)."""
+    return " + ".join(sorted({r["device"] for run in runs_of_key for r in run if "device" in r}))
+
+
+
+# ---------------------------------------------------------------------------------------------
+# A trained run: its rpo file, its checkpoint, its last evaluation episode
+# ---------------------------------------------------------------------------------------------
+
+
+def run_module(run_dir: Path):
+    """The rpo_*.py module that wrote a run directory (config.json names it)."""
+    config = common.read_run_config(run_dir)
+    if config.get("algorithm") is None:
+        raise CheckpointError(f"{run_dir / 'config.json'} does not name the rpo file that wrote it")
+    return importlib.import_module(config["algorithm"])
+
+
+def load_trained(run_dir: str | Path, **overrides) -> tuple[Any, Any, int]:
+    """(trainer, runner, env steps) of a run directory's checkpoint, the runner's env states
+    left as shapes (only the parameters and statistics are read). `overrides` replace flags
+    that only shape the rebuilt trainer (num_eval_envs)."""
+    run_dir = Path(run_dir)
+    module = run_module(run_dir)
+    cfg, saved_model = common.resume_config(module.Config, run_dir, {})
+    trainer = module.make_train(dataclasses.replace(cfg, **overrides))
+    like = jax.eval_shape(lambda: common.init_runners(trainer))
+    runner, meta = common.load_run_checkpoint(run_dir, like, saved_model)
+    return trainer, runner, meta["env_steps"]
+
+
+def evaluation_episode(trainer: Any, runner: Any, env_steps: int) -> dict:
+    """Seed 0's episode of the evaluation at env_steps, as the run recorded it (the run's
+    evaluation keys, all seeds evaluated together): obs, qpos, length."""
+    def evaluate(params, stats, keys):
+        return trainer.evaluate(runner._replace(params=params, obs_stats=stats), keys)
+
+    keys = common.eval_keys(trainer.cfg, env_steps // common.steps_per_chunk(trainer.cfg))
+    stats = jax.jit(jax.vmap(evaluate))(runner.params, runner.obs_stats, keys)
+    return common.seed_slice(jax.device_get(stats["episode"]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Rendering
+# ---------------------------------------------------------------------------------------------
+
+
+def render_frames(trainer: Any, qpos: np.ndarray, width: int, height: int,
+                  camera: int | str) -> list[np.ndarray]:
+    """RGB frames of the env's model at each qpos, printing frames done and frames/s."""
+    import mujoco
+
+    model = trainer.env.env.mj_model
+    model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+    model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+    data = mujoco.MjData(model)
+    frames, start = [], time.time()
+    with mujoco.Renderer(model, height, width) as renderer:
+        for n, q in enumerate(qpos, 1):
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=camera)
+            frames.append(renderer.render())
+            if n % 100 == 0 or n == len(qpos):
+                print(f"rendered {n}/{len(qpos)} frames, {n / (time.time() - start):.1f} "
+                      "frames/s", flush=True)
+    return frames
+
+
+def write_video(frames: list[np.ndarray], out: Path, fps: float) -> Path:
+    """mp4 through ffmpeg (on PATH, or imageio-ffmpeg's); a gif beside it where there is none."""
+    import shutil
+    import subprocess
+
+    ffmpeg = shutil.which("ffmpeg")
+    if ffmpeg is None:
+        try:
+            import imageio_ffmpeg
+
+            ffmpeg = imageio_ffmpeg.get_ffmpeg_exe()
+        except (ImportError, RuntimeError):
+            ffmpeg = None
+    if ffmpeg is None or out.suffix == ".gif":
+        from PIL import Image
+
+        out = out.with_suffix(".gif")
+        images = [Image.fromarray(f) for f in frames]
+        images[0].save(out, save_all=True, append_images=images[1:], loop=0,
+                       duration=max(20, round(1000 / fps)))
+        return out
+    height, width, _ = frames[0].shape
+    command = [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
+               "-s", f"{width}x{height}", "-r", f"{fps:g}", "-i", "-", "-pix_fmt", "yuv420p",
+               "-vcodec", "libx264", str(out)]
+    subprocess.run(command, input=np.stack(frames).tobytes(), check=True)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The command line
+# ---------------------------------------------------------------------------------------------
+
+
+def plot_command(args: argparse.Namespace) -> str:
+    common.plot_runs(args.run_dirs, args.out)
+    return f"wrote {args.out}"
+
+
+def table_command(args: argparse.Namespace) -> str:
+    if not (args.run_dirs or args.paper_grid):
+        raise ValueError("table needs run directories (or --paper-grid)")
+    return results_table(args.run_dirs, args.paper_grid)
+
+
+def edges_command(args: argparse.Namespace) -> str:
+    if args.top < 1:
+        raise ValueError(f"--top must be positive, got {args.top}")
+    module = run_module(Path(args.run_dir))
+    if not hasattr(module, "edge_functions"):
+        raise CheckpointError(f"{args.run_dir} is a {module.__name__}.py run: its network has "
+                              "no edge functions to draw (an MLP's units are not univariate)")
+    trainer, runner, env_steps = load_trained(args.run_dir)
+    common.write_edges(module, trainer, common.seed_slice(runner.params),
+                       common.seed_slice(runner.obs_stats),
+                       evaluation_episode(trainer, runner, env_steps), args.out, args.top)
+    return f"wrote {args.out}"
+
+
+def video_command(args: argparse.Namespace) -> str:
+    if min(args.steps, args.width, args.height) < 1:
+        raise ValueError("--steps, --width and --height must be positive")
+    if args.width % 2 or args.height % 2:
+        raise ValueError(f"--width and --height must be even (H.264), got {args.width}x{args.height}")
+    trainer, runner, env_steps = load_trained(args.run_dir)
+    episode = evaluation_episode(trainer, runner, env_steps)
+    qpos = episode["qpos"][:max(min(int(episode["length"]), args.steps), 1)]
+    camera = args.camera
+    if camera is None:  # the model's first camera (DM Control's track the body), else free
+        camera = 0 if trainer.env.env.mj_model.ncam else -1
+    elif camera.lstrip("-").isdigit():
+        camera = int(camera)
+    frames = render_frames(trainer, qpos, args.width, args.height, camera)
+    written = write_video(frames, Path(args.out), 1.0 / trainer.env.env.dt)
+    return f"wrote {written} ({len(frames)} frames, {args.width}x{args.height})"
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = common.OneLineParser(description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    plot = commands.add_parser("plot", help="eval return vs env steps from run directories")
+    plot.add_argument("run_dirs", nargs="+", help="run directories with config.json and metrics.jsonl")
+    plot.add_argument("-o", "--out", default="fig.png", help="output PNG (default fig.png)")
+    plot.set_defaults(run=plot_command)
+    table = commands.add_parser("table", help="markdown table of last and peak eval return")
+    table.add_argument("run_dirs", nargs="*", help="run directories with config.json and metrics.jsonl")
+    table.add_argument("--paper-grid", action="store_true",
+                       help="also list the paper's tasks x models that have no run (not run yet)")
+    table.set_defaults(run=table_command)
+    edges = commands.add_parser("edges", help="the actor's first-layer edge functions of a run "
+                                              "(KAN models) as a PNG")
+    edges.add_argument("run_dir", help="run directory with config.json and checkpoint.npz")
+    edges.add_argument("-o", "--out", default="edges.png", help="output PNG (default edges.png)")
+    edges.add_argument("--top", type=int, default=16, help="edges to draw, most important first")
+    edges.set_defaults(run=edges_command)
+    video = commands.add_parser("video", help="render one deterministic evaluation episode")
+    video.add_argument("run_dir", help="run directory with config.json and checkpoint.npz")
+    video.add_argument("-o", "--out", default="episode.mp4",
+                       help="output .mp4 (.gif where no ffmpeg is found, or if asked for)")
+    video.add_argument("--steps", type=int, default=common.EPISODE_LENGTH, help="env steps to render")
+    video.add_argument("--width", type=int, default=480, help="frame width (even)")
+    video.add_argument("--height", type=int, default=360, help="frame height (even)")
+    video.add_argument("--camera", default=None,
+                       help="camera name or id (default: the model's first camera, else free)")
+    video.set_defaults(run=video_command)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = make_parser().parse_args(argv)
+    try:
+        print(args.run(args))
+    except common.CLI_ERRORS as err:
+        return common.report_error(err)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
