@@ -185,7 +185,7 @@ def network_profile(batch: int, repeats: int) -> dict:
     for name, module, overrides in (
             ("SineKAN, jnp.sin", with_sin, {}), ("SineKAN, sine -> argument", without_sine, {}),
             ("SineKAN, frequencies' gradient stopped", fixed_freq, {}),
-            ("TruKAN-Fixed, no LayerNorm", rpo_trukan, {"layer_norm": False}),
+            ("TruKAN-Fixed, no LayerNorm", rpo_trukan, {"norm": "none"}),
             ("TruKAN-Fixed, basis (B, I, k+1+K) transposed", edge_major, {})):
         params, apply, _ = actor(module, overrides)
         fns[name] = (loss_gradient(apply), params)

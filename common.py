@@ -585,7 +585,7 @@ def load_run_checkpoint(run_dir: Path, like: Any, model: str) -> tuple[Any, dict
 # ---------------------------------------------------------------------------------------------
 #
 # What it needs of an rpo file (the RPO core's flags, not its network):
-# - PRESETS, {name: {flag: value}}, and a frozen Config dataclass whose fields carry their help
+# - PRESETS, {name: {flag: value}} (merge_presets), and a frozen Config dataclass whose fields carry their help
 #   text (metadata "help", optionally "choices"), among them the core's task, preset, seed,
 #   num_seeds, total_steps, num_envs, num_eval_envs, eval_every, unroll_length,
 #   num_minibatches, accumulate, update_epochs, episode_length, min_std, max_std, hidden,
@@ -659,6 +659,12 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"error: {message} (see --help)\n")
 
 
+def merge_presets(core: dict[str, dict], network: dict[str, dict]) -> dict[str, dict]:
+    """Each preset's core flags (the same in every rpo file) plus what it sets in one file's
+    network."""
+    return {name: {**values, **network.get(name, {})} for name, values in core.items()}
+
+
 def preset_help(presets: dict[str, dict]) -> str:
     """--preset's help text: each preset's name and the flags it sets."""
     def as_flags(values: dict) -> str:
@@ -679,7 +685,7 @@ def parse_args(config_cls: type, argv: list[str] | None = None, description: str
     parser.add_argument("--resume", default=None, metavar="RUN_DIR",
                         help="continue this run from its checkpoint (its saved flags are used)")
     parser.add_argument("--distributed", action="store_true",
-                        help="multi-host run: jax.distributed.initialize() first (see README); "
+                        help="multi-host run: jax.distributed.initialize() first (docs/design.md); "
                              "needs --run-dir or --resume on a filesystem every host sees")
     for field in dataclasses.fields(config_cls):
         flag = "--" + field.name.replace("_", "-")

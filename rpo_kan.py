@@ -31,17 +31,18 @@ TASK_DEFAULTS = {
 }
 
 # --preset NAME: flag values set together (an explicit flag still wins; config.json records
-# them as preset_flags). paper: the defaults below. brax: Playground's Brax PPO settings for
-# DM Control in this core's flags, the parity check (docs/tuning.md): its discount, unroll,
-# entropy cost, clip, Adam, raw rewards x 10 and unclipped value loss, and its minibatch size
-# (num_envs / 2 x 30 samples) and 16 epochs, so as many gradient steps per env step.
-PRESETS = {
-    "paper": {},
-    "brax": {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate": 1,
-             "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0,
-             "learning_rate": 1e-3, "normalize_rewards": False, "reward_scale": 10.0,
-             "clip_value": False, "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999},
-}
+# them as preset_flags; docs/tuning.md measured them). paper: the defaults below. brax:
+# Playground's Brax PPO settings for DM Control in this core's flags, the parity check: its
+# discount, unroll, entropy cost, clip, Adam, raw rewards x 10 and unclipped value loss, and
+# its minibatch size (num_envs / 2 x 30 samples) and 16 epochs, so as many gradient steps per
+# env step. tuned: what the ablation found best across tasks for the KAN models.
+BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate": 1,
+        "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0, "learning_rate": 1e-3,
+        "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
+        "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
+CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": BRAX}  # the same in every rpo file
+# What a preset sets in this file's network: nothing.
+PRESETS = common.merge_presets(CORE_PRESETS, {})
 
 
 _flag = common.flag  # a field with its --help text

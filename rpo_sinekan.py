@@ -31,17 +31,18 @@ TASK_DEFAULTS = {
 }
 
 # --preset NAME: flag values set together (an explicit flag still wins; config.json records
-# them as preset_flags). paper: the defaults below. brax: Playground's Brax PPO settings for
-# DM Control in this core's flags, the parity check (docs/tuning.md): its discount, unroll,
-# entropy cost, clip, Adam, raw rewards x 10 and unclipped value loss, and its minibatch size
-# (num_envs / 2 x 30 samples) and 16 epochs, so as many gradient steps per env step.
-PRESETS = {
-    "paper": {},
-    "brax": {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate": 1,
-             "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0,
-             "learning_rate": 1e-3, "normalize_rewards": False, "reward_scale": 10.0,
-             "clip_value": False, "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999},
-}
+# them as preset_flags; docs/tuning.md measured them). paper: the defaults below. brax:
+# Playground's Brax PPO settings for DM Control in this core's flags, the parity check: its
+# discount, unroll, entropy cost, clip, Adam, raw rewards x 10 and unclipped value loss, and
+# its minibatch size (num_envs / 2 x 30 samples) and 16 epochs, so as many gradient steps per
+# env step. tuned: what the ablation found best across tasks for the KAN models.
+BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate": 1,
+        "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0, "learning_rate": 1e-3,
+        "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
+        "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
+CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": BRAX}  # the same in every rpo file
+# What a preset sets in this file's network: nothing.
+PRESETS = common.merge_presets(CORE_PRESETS, {})
 
 
 _flag = common.flag  # a field with its --help text
@@ -184,8 +185,8 @@ def sine_of_reduced(r: jax.Array) -> jax.Array:
 @jax.custom_jvp
 def sine(t: jax.Array) -> jax.Array:
     """sin t from elementwise arithmetic, within 3e-7 of sin (its derivative of cos) for
-    |t| <= 100 (test_baselines): XLA's CPU sin is not vectorised, this is (README, "Network
-    cost on the CPU")."""
+    |t| <= 100 (test_baselines): XLA's CPU sin is not vectorised, this is
+    (docs/performance.md)."""
     return sine_of_reduced(reduced_angle(t))
 
 
@@ -199,7 +200,7 @@ def sine_jvp(primals, tangents):
 def sinekan_basis(x: jax.Array, freq: jax.Array, phases: jax.Array) -> jax.Array:
     """x (B, I), freq (G,), phases (I, G) -> sin(w_g x_i + p_ig), shape (B, I, G). The w_g x_i
     are a (B I, 1) @ (1, G) matmul so that their gradients are matmuls: as a broadcast, the
-    frequencies' gradient was a reduction over B and I, slow on the CPU (README)."""
+    frequencies' gradient was a reduction over B and I, slow on the CPU (docs/performance.md)."""
     theta = (x.reshape(-1, 1) @ freq[None]).reshape(*x.shape, -1)
     return sine(theta + phases)
 

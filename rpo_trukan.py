@@ -31,17 +31,18 @@ TASK_DEFAULTS = {
 }
 
 # --preset NAME: flag values set together (an explicit flag still wins; config.json records
-# them as preset_flags). paper: the defaults below. brax: Playground's Brax PPO settings for
-# DM Control in this core's flags, the parity check (docs/tuning.md): its discount, unroll,
-# entropy cost, clip, Adam, raw rewards x 10 and unclipped value loss, and its minibatch size
-# (num_envs / 2 x 30 samples) and 16 epochs, so as many gradient steps per env step.
-PRESETS = {
-    "paper": {},
-    "brax": {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate": 1,
-             "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0,
-             "learning_rate": 1e-3, "normalize_rewards": False, "reward_scale": 10.0,
-             "clip_value": False, "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999},
-}
+# them as preset_flags; docs/tuning.md measured them). paper: the defaults below. brax:
+# Playground's Brax PPO settings for DM Control in this core's flags, the parity check: its
+# discount, unroll, entropy cost, clip, Adam, raw rewards x 10 and unclipped value loss, and
+# its minibatch size (num_envs / 2 x 30 samples) and 16 epochs, so as many gradient steps per
+# env step. tuned: what the ablation found best across tasks for the KAN models.
+BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate": 1,
+        "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0, "learning_rate": 1e-3,
+        "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
+        "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
+CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": BRAX}  # the same in every rpo file
+# What a preset sets in this file's network: tuned bounds the powers' inputs by tanh.
+PRESETS = common.merge_presets(CORE_PRESETS, {"tuned": {"norm": "tanh"}})
 
 
 _flag = common.flag  # a field with its --help text
@@ -108,10 +109,11 @@ class Config:
                                  "per-output: one per (input, output) edge",
                        choices=("shared", "per-output"))
     slow_lr_scale: float = _flag(0.1, "learning-rate multiplier for the knots")
-    layer_norm: bool = _flag(True, "LayerNorm before every TruKAN layer (keeps powers bounded)")
-    input_layer_norm: bool = _flag(True, "with --layer-norm, before the first layer too (the "
-                                         "paper); --no-input-layer-norm keeps the observation's "
-                                         "scale, which the obs normaliser already bounds")
+    norm: str = _flag("layernorm", "what bounds each layer's inputs for the powers: layernorm "
+                      "(the paper: a LayerNorm before every layer), layernorm-hidden (none before "
+                      "the first layer, whose inputs the obs normaliser bounds), tanh (tanh of "
+                      "each input: inside the knots' range, each input keeps its own scale) or "
+                      "none", choices=("layernorm", "layernorm-hidden", "tanh", "none"))
 
     def resolved(self) -> "Config":
         """Fill the per-task defaults that were left unset."""
@@ -183,7 +185,7 @@ def powers_of(x: jax.Array, order: int) -> list[jax.Array]:
 
 def shared_basis_by_term(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
     """x (B, I), knots (I, K) -> [x^0..x^k, relu(x - t_j)^k] stacked (B, k+1+K, I): with the
-    inputs innermost they and their gradient vectorise on the CPU (README, "Network cost")."""
+    inputs innermost they and their gradient vectorise on the CPU (docs/performance.md)."""
     truncated = [jax.nn.relu(x - knots[:, j]) ** order for j in range(knots.shape[1])]
     return jnp.stack(powers_of(x, order) + truncated, axis=1)
 
@@ -231,10 +233,17 @@ def layer_knots(layer: dict, cfg: Config) -> jax.Array:
     return jnp.broadcast_to(fixed_knots(cfg), edges + (cfg.num_knots,))
 
 
+def bounded_inputs(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
+    """The layer's inputs as its powers see them (--norm): LayerNormed where the layer has a
+    LayerNorm, else tanh'd or as they are."""
+    if "ln_scale" in layer:
+        return layer_norm(x, layer["ln_scale"], layer["ln_bias"])
+    return jnp.tanh(x) if cfg.norm == "tanh" else x
+
+
 def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
     """y_o = sum_i phi_io(x_i) + b_o, one contraction over (input, basis)."""
-    if "ln_scale" in layer:
-        x = layer_norm(x, layer["ln_scale"], layer["ln_bias"])
+    x = bounded_inputs(layer, x, cfg)
     knots, k = layer_knots(layer, cfg), cfg.order
     if knots.ndim == 2:  # shared knots: one (B, (k+1+K) I) @ ((k+1+K) I, O) matmul
         coef = layer["coef"].transpose(2, 0, 1).reshape(-1, layer["coef"].shape[1])
@@ -249,7 +258,7 @@ def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
     """One layer's edges for `analyze.py edges`: x (B, I) its inputs -> the values the edges
     see (after the LayerNorm) and phi, a function (G, I) -> (G, I, O) evaluating every
     phi_io(u) = sum_f coef_iof basis_f(u) (the bias belongs to the node), with the knots."""
-    u = layer_norm(x, layer["ln_scale"], layer["ln_bias"]) if "ln_scale" in layer else x
+    u = bounded_inputs(layer, x, cfg)
     knots = layer_knots(layer, cfg)
     pattern = "gif,iof->gio" if knots.ndim == 2 else "giof,iof->gio"
     return {"inputs": u, "knots": knots,
@@ -261,7 +270,8 @@ def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
 def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
     sizes = [in_size, hidden, hidden, out_size]
     keys = jax.random.split(key, 3)
-    norm = [cfg.layer_norm and (i > 0 or cfg.input_layer_norm) for i in range(3)]
+    norm = [cfg.norm == "layernorm" or (cfg.norm == "layernorm-hidden" and i > 0)
+            for i in range(3)]
     return {f"layer{i}": init_layer(keys[i], sizes[i], sizes[i + 1], cfg, norm[i])
             for i in range(3)}
 

@@ -25,11 +25,12 @@ declare -A FLAGS=(
   [paper+raw-rewards]="--no-normalize-rewards --reward-scale 10 --no-clip-value"
   [paper+adam]="--clip-eps 0.3 --weight-decay 0 --max-grad-norm 0 --adam-b2 0.999"
   [paper+gamma+steps+ent]="--gamma 0.995 --accumulate 1 --ent-coef 0.01"
-  [paper+no-ln]="--no-layer-norm"  # TruKAN only (MODELS=trukan-fixed)
-  [paper+gamma+steps+ent+no-ln]="--gamma 0.995 --accumulate 1 --ent-coef 0.01 --no-layer-norm"
-  [paper+no-input-ln]="--no-input-layer-norm"  # TruKAN only: LayerNorm on hidden layers only
+  [paper+no-ln]="--norm none"  # TruKAN only (MODELS=trukan-fixed)
+  [paper+gamma+steps+ent+no-ln]="--gamma 0.995 --accumulate 1 --ent-coef 0.01 --norm none"
+  [paper+no-input-ln]="--norm layernorm-hidden"  # TruKAN only
   [brax]="--preset brax"
-  [brax+no-input-ln]="--preset brax --no-input-layer-norm"  # TruKAN only
+  [brax+no-input-ln]="--preset brax --norm layernorm-hidden"  # TruKAN only
+  [brax+tanh]="--preset brax --norm tanh"  # TruKAN only
   [brax-gamma]="--preset brax --gamma 0.97"
   [brax-epochs]="--preset brax --update-epochs 4"
   [brax-ent]="--preset brax --ent-coef 0.002"

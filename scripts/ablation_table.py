@@ -3,9 +3,10 @@ last eval return (mean over seeds, min - max) and the mean of the seeds' peaks.
 
     python scripts/ablation_table.py            # every setting under results/ablation
 
-The paper setting is the committed CPU grid (results/cpu, --perturb update), the brax setting
-results/cpu-brax where it has the model (make reproduce-cpu PRESET=brax), and the Brax PPO
-row its committed cells (results/cpu/brax_ppo-*); a cell without a run says "not run yet".
+The paper setting is the committed CPU grid (results/cpu, --perturb update), the brax and
+tuned settings results/cpu-brax and results/cpu-tuned where they have the model (make
+reproduce-cpu PRESET=...), else results/ablation/SETTING; the Brax PPO row is its committed
+cells (results/cpu/brax_ppo-*); a cell without a run says "not run yet".
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ import common  # noqa: E402
 
 TASKS = ("PointMass", "CartpoleSwingup", "WalkerWalk")
 MODELS = {"mlp": "MLP", "trukan-fixed": "TruKAN-Fixed"}
-REFERENCE = {"paper": ROOT / "results/cpu", "brax": ROOT / "results/cpu-brax"}
+REFERENCE = {"paper": ROOT / "results/cpu", "brax": ROOT / "results/cpu-brax",
+             "tuned": ROOT / "results/cpu-tuned"}
 
 
 def cell(run_dir: Path) -> str:
@@ -36,13 +38,18 @@ def cell(run_dir: Path) -> str:
     return f"{np.mean(last):.1f} ({min(last):.1f} - {max(last):.1f}) / {np.mean(peak):.1f}"
 
 
-def setting_dir(setting: str) -> Path:
-    return REFERENCE.get(setting, ROOT / "results/ablation" / setting)
+def cell_dir(setting: str, cell_name: str) -> Path:
+    """A setting's cell: in its grid's directory where that has it, else in the ablation's."""
+    grid = REFERENCE.get(setting)
+    if grid is not None and (grid / cell_name).exists():
+        return grid / cell_name
+    return ROOT / "results/ablation" / setting / cell_name
 
 
 def main() -> int:
-    settings = ["paper"] + sorted(p.name for p in (ROOT / "results/ablation").glob("paper+*"))
-    settings += ["brax"] + sorted(p.name for p in (ROOT / "results/ablation").glob("brax-*"))
+    ablation = ROOT / "results/ablation"
+    settings = ["paper"] + sorted(p.name for p in ablation.glob("paper+*"))
+    settings += ["brax"] + sorted(p.name for p in ablation.glob("brax[+-]*")) + ["tuned"]
     header = "| setting | " + " | ".join(TASKS) + " |\n| --- |" + " --- |" * len(TASKS)
     brax = []
     for task in TASKS:
@@ -52,7 +59,7 @@ def main() -> int:
         print(f"#### {model}\n\n{header}")
         print("| Brax PPO (reference) | " + " | ".join(brax) + " |")
         for setting in settings:
-            cells = [cell(setting_dir(setting) / f"{key}-{task}") for task in TASKS]
+            cells = [cell(cell_dir(setting, f"{key}-{task}")) for task in TASKS]
             if any(c != "not run yet" for c in cells):
                 print(f"| {setting} | " + " | ".join(cells) + " |")
         print()

@@ -146,12 +146,12 @@ def test_rpo_core_source_is_identical_to_rpo_trukan(module):
         assert inspect.getsource(getattr(module, name)) == inspect.getsource(
             getattr(rpo_trukan, name)), name
     assert module.TASK_DEFAULTS == rpo_trukan.TASK_DEFAULTS
-    assert module.PRESETS == rpo_trukan.PRESETS  # the same --preset flags in every file
+    assert module.CORE_PRESETS == rpo_trukan.CORE_PRESETS  # the same core presets in every file
 
 
 def _shared_flags(module):
     network_flags = {"order", "num_knots", "knot_low", "knot_high", "learnable_knots", "knots",
-                     "slow_lr_scale", "layer_norm", "input_layer_norm", "grid", "grid_low",
+                     "slow_lr_scale", "layer_norm", "norm", "grid", "grid_low",
                      "grid_high", "activation"}
     return {f.name: f.default for f in dataclasses.fields(module.Config)
             if f.name not in network_flags}

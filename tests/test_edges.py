@@ -34,7 +34,7 @@ def _only_edge_00(curves):
 
 
 def test_trukan_edge_set_to_x_squared_is_x_squared_and_ranks_first():
-    cfg = rpo_trukan.Config(task="walk", layer_norm=False)
+    cfg = rpo_trukan.Config(task="walk", norm="none")
     coef = np.zeros((3, 2, cfg.order + 1 + cfg.num_knots), np.float32)
     coef[0, 0, 2] = 1.0  # the x^2 column of edge (0, 0)
     actor = _zero_layer(rpo_trukan, cfg, coef=jnp.asarray(coef))

@@ -93,7 +93,7 @@ def test_learnable_knots_stay_increasing_inside_the_range_when_pushed_together(k
 
 @pytest.mark.parametrize("knots", ["shared", "per-output"])
 def test_layer_output_shapes_and_edge_formula(knots):
-    cfg = dataclasses.replace(CFG, knots=knots, layer_norm=False)
+    cfg = dataclasses.replace(CFG, knots=knots, norm="none")
     layer = R.init_layer(jax.random.PRNGKey(2), 3, 2, cfg, norm=False)
     layer = {**layer, "bias": jnp.array([0.5, -1.0])}
     x = jax.random.normal(jax.random.PRNGKey(3), (5, 3))
@@ -109,28 +109,30 @@ def test_layer_output_shapes_and_edge_formula(knots):
     np.testing.assert_allclose(y, expected + np.array([0.5, -1.0]), rtol=1e-5, atol=1e-6)
 
 
-def test_layer_norm_keeps_huge_inputs_finite_where_the_powers_overflow_without_it():
+def test_layer_norm_and_tanh_keep_huge_inputs_finite_where_the_powers_overflow_without():
     x = 1e4 * jax.random.normal(jax.random.PRNGKey(5), (16, 67))
-    for layer_norm in (True, False):
-        cfg = dataclasses.replace(CFG, learnable_knots=True, knots="per-output",
-                                  layer_norm=layer_norm)
+    for norm in ("layernorm", "tanh", "none"):
+        cfg = dataclasses.replace(CFG, learnable_knots=True, knots="per-output", norm=norm)
         params = R.init_network(jax.random.PRNGKey(4), 67, 42, 39, cfg)
         out, grads = jax.value_and_grad(lambda p: R.apply_network(p, x, cfg).sum())(params)
         finite = all(bool(jnp.isfinite(leaf).all())
                      for leaf in jax.tree_util.tree_leaves((out, grads)))
-        assert finite == layer_norm, layer_norm  # x^3 cubed again by the next layer: inf
+        assert finite == (norm != "none"), norm  # x^3 cubed again by the next layer: inf
 
 
-def test_without_the_input_layer_norm_the_network_sees_the_observations_scale():
+@pytest.mark.parametrize("norm, layer_norms", [("layernorm", [True, True, True]),
+                                               ("layernorm-hidden", [False, True, True]),
+                                               ("tanh", [False, False, False])])
+def test_only_a_layer_norm_before_the_first_layer_hides_the_observations_scale(norm,
+                                                                              layer_norms):
     # A LayerNorm over the observation's few features makes the policy blind to its scale:
     # on PointMass, how far the mass is from the target (docs/tuning.md).
     x = jax.random.normal(jax.random.PRNGKey(6), (8, 4))
-    for input_norm in (True, False):
-        cfg = dataclasses.replace(CFG, input_layer_norm=input_norm)
-        params = R.init_network(jax.random.PRNGKey(7), 4, 2, 6, cfg)
-        assert [("ln_scale" in params[f"layer{i}"]) for i in range(3)] == [input_norm, True, True]
-        near, far = R.apply_network(params, x, cfg), R.apply_network(params, 3 * x, cfg)
-        assert np.allclose(near, far, atol=1e-5) == input_norm, input_norm
+    cfg = dataclasses.replace(CFG, norm=norm)
+    params = R.init_network(jax.random.PRNGKey(7), 4, 2, 6, cfg)
+    assert [("ln_scale" in params[f"layer{i}"]) for i in range(3)] == layer_norms
+    near, far = R.apply_network(params, x, cfg), R.apply_network(params, 3 * x, cfg)
+    assert np.allclose(near, far, atol=1e-5) == (norm == "layernorm")
 
 
 def test_parameter_counts_fit_the_paper_budgets_at_width_39_fixed_and_learnable():
@@ -232,7 +234,7 @@ def constant_actor(cfg, mean, raw_std):
 @pytest.mark.parametrize("perturb", ["rollout", "update"])
 def test_rpo_loss_against_hand_computed_values(perturb):
     cfg = dataclasses.replace(CFG, perturb=perturb, zeta=0.5, ent_coef=0.01, vf_coef=0.5,
-                              layer_norm=False)
+                              norm="none")
     actor = constant_actor(cfg, 0.2, 0.0)  # mu = 0.2, sigma = 1e-3 + (1 - 1e-3) sigmoid(0)
     critic = jax.tree_util.tree_map(jnp.zeros_like, R.init_network(jax.random.PRNGKey(1), 2, 1, 3, cfg))
     sigma = 1e-3 + (1 - 1e-3) * 0.5
@@ -262,7 +264,7 @@ def test_rpo_loss_against_hand_computed_values(perturb):
 
 
 def test_no_clip_value_is_the_plain_squared_error_in_the_rpo_loss():
-    cfg = dataclasses.replace(CFG, zeta=0.0, layer_norm=False)
+    cfg = dataclasses.replace(CFG, zeta=0.0, norm="none")
     actor = constant_actor(cfg, 0.2, 0.0)
     critic = jax.tree_util.tree_map(jnp.zeros_like, R.init_network(jax.random.PRNGKey(1), 2, 1, 3, cfg))
     critic["layer2"]["bias"] = jnp.array([1.0])  # V = 1 everywhere
