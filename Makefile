@@ -19,10 +19,10 @@ $(STAMP): requirements.txt
 test: install render-libs
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder --durations=15 tests
 
-# TruKAN-RPO at the paper's walk settings on FingerSpin, CPU-sized (about 10 minutes on 2
-# cores, see README), then a video of one evaluation episode; the run directory also holds
-# learning_curve.png and edges.png. --perturb update: the paper's rollout-side perturbation
-# collapses on this task after ~1M steps (README, "Where the perturbation goes"). TASK=stand
+# TruKAN-RPO at the paper's walk settings on FingerSpin, CPU-sized (under 10 minutes on 2
+# cores, README), then a video of the first 500 steps of one evaluation episode; the run
+# directory also holds learning_curve.png and edges.png. --perturb update: the paper's rollout-side perturbation
+# collapses on this task after ~1M steps (docs/deviations.md). TASK=stand
 # (walk, run) trains the humanoid instead, at 64 envs and the paper's own perturbation (it
 # barely moves in ten CPU minutes); on a GPU run `python rpo_trukan.py --task stand`.
 TASK ?= FingerSpin
@@ -30,12 +30,12 @@ RUN_DIR ?= runs/make-run-$(NOW)
 ifneq ($(filter stand walk run,$(TASK)),)
 RUN_SIZE := --num-envs 64 --num-eval-envs 8 --total-steps 262144 --eval-every 65536
 else
-RUN_SIZE := --perturb update --num-envs 256 --num-eval-envs 16 --total-steps 1310720 \
+RUN_SIZE := --perturb update --num-envs 256 --num-eval-envs 16 --total-steps 786432 \
   --eval-every 262144
 endif
 run: install render-libs
 	$(BIN)/python rpo_trukan.py --task $(TASK) $(RUN_SIZE) --run-dir $(RUN_DIR)
-	$(BIN)/python analyze.py video $(RUN_DIR) -o $(RUN_DIR)/episode.mp4
+	$(BIN)/python analyze.py video $(RUN_DIR) -o $(RUN_DIR)/episode.mp4 --steps 500
 
 # MuJoCo's offscreen renderer (analyze.py video) needs an EGL: Mesa's (software) on a CPU
 # machine, the NVIDIA driver's on a GPU one. Installed from Debian's packages where missing.
@@ -70,7 +70,7 @@ reproduce: install
 	$(BIN)/python analyze.py plot results/*-* -o docs/figure2.png
 	$(BIN)/python analyze.py table --paper-grid results/*-*
 
-# The CPU grid (README, "Results on a CPU"): the five models and Brax PPO on three small DM
+# The CPU grid (docs/results.md): the five models and Brax PPO on three small DM
 # Control tasks, 3 seeds each (one vmapped program per model and task; Brax PPO one program
 # per seed), all at one env count and step budget. PRESET=paper (the paper's walk settings,
 # --perturb update for every model) writes results/cpu; another preset (PRESET=brax: Brax

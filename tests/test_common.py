@@ -350,13 +350,13 @@ def test_an_rpo_file_and_common_copied_alone_train_and_draw_their_pictures(tmp_p
         assert (tmp_path / "run" / picture).stat().st_size > 10_000
 
 
-def test_readme_shows_the_table_of_the_committed_cpu_grid():
+def test_the_results_page_shows_the_table_of_the_committed_cpu_grid():
     root = Path(common.__file__).parent
     runs = sorted(str(p) for p in (root / "results" / "cpu").iterdir())
     assert len(runs) == 3 * (5 + 3)  # 3 tasks x (5 RPO models, Brax PPO's 3 one-seed runs)
     table = analyze.results_table(runs)
     assert table.count("| 3 | 0.31M |") == 3 * 6  # every cell: 3 seeds, the whole budget
-    assert table in (root / "README.md").read_text()
+    assert table in (root / "docs" / "results.md").read_text()
 
 
 def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_runs(capsys):
