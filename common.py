@@ -585,9 +585,9 @@ def load_run_checkpoint(run_dir: Path, like: Any, model: str) -> tuple[Any, dict
 # ---------------------------------------------------------------------------------------------
 #
 # What it needs of an rpo file (the RPO core's flags, not its network):
-# - PRESETS, {name: {flag: value}} (merge_presets), and a frozen Config dataclass whose fields carry their help
-#   text (metadata "help", optionally "choices"), among them the core's task, preset, seed,
-#   num_seeds, total_steps, num_envs, num_eval_envs, eval_every, unroll_length,
+# - PRESETS, {name: {flag: value}} (merge_presets), and a frozen Config dataclass whose fields
+#   carry their help text (metadata "help", optionally "choices"), among them the core's task,
+#   preset, seed, num_seeds, total_steps, num_envs, num_eval_envs, eval_every, unroll_length,
 #   num_minibatches, accumulate, update_epochs, episode_length, min_std, max_std, hidden,
 #   learning_rate and run_dir (validate_flags checks them), and the properties batch_size and
 #   iterations_per_chunk;
@@ -595,8 +595,9 @@ def load_run_checkpoint(run_dir: Path, like: Any, model: str) -> tuple[Any, dict
 #   (its name), sizes ({policy_params, value_params, knot_params} for config.json),
 #   init(key) -> runner, train_chunk(runner) -> (runner, metrics) and evaluate(runner, key)
 #   -> metrics with an "episode";
-# - a runner: a NamedTuple with params ({"actor": ..., "critic": ...}) and obs_stats (an
-#   ObsStats); its MuJoCo states are checkpointed as resume_state;
+# - a runner: a NamedTuple with params ({"actor": ..., "critic": ...}), obs_stats (an
+#   ObsStats), env_state and obs (sharded on the env axis when one seed is split over
+#   devices); its MuJoCo states are checkpointed as resume_state;
 # - optionally edge_functions(layer, x, cfg), for edges.png (the KAN files).
 
 CLI_ERRORS = (ValueError, FileNotFoundError, FileExistsError, KeyError, json.JSONDecodeError,

@@ -15,7 +15,6 @@ import pytest
 
 import analyze
 import common
-from conftest import SMALL_RUN
 
 
 def test_env_outputs_have_the_documented_shapes_and_dtypes(cartpole):
@@ -336,15 +335,19 @@ def test_bad_analysis_input_is_one_error_line_and_exit_2_as_in_training(args, me
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0]
 
 
-def test_an_rpo_file_and_common_copied_alone_train_and_draw_their_pictures(tmp_path):
-    root = Path(common.__file__).parent
+def test_an_rpo_file_and_common_copied_alone_train_and_draw_their_pictures(tmp_path, trukan_run):
+    # trukan_run's flags: its programs are in the compilation cache when this runs after it
+    root, cfg = Path(common.__file__).parent, trukan_run[0]
     for name in ("rpo_trukan.py", "common.py"):
         (tmp_path / name).write_bytes((root / name).read_bytes())
-    flags = [f"--{k.replace('_', '-')}={v}" for k, v in SMALL_RUN.items()]
+    changed = [f for f in dataclasses.fields(cfg)
+               if getattr(cfg, f.name) != f.default and f.name != "run_dir"]
+    flags = [("--" if getattr(cfg, f.name) else "--no-") + f.name.replace("_", "-")
+             if f.type == "bool" else f"--{f.name.replace('_', '-')}={getattr(cfg, f.name)}"
+             for f in changed]
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    result = subprocess.run([sys.executable, "rpo_trukan.py", *flags, "--hidden=4",
-                             "--run-dir=run"], cwd=tmp_path, env=env, capture_output=True,
-                            text=True)
+    result = subprocess.run([sys.executable, "rpo_trukan.py", *flags, "--run-dir=run"],
+                            cwd=tmp_path, env=env, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr[-2000:]
     for picture in ("learning_curve.png", "edges.png"):
         assert (tmp_path / "run" / picture).stat().st_size > 10_000
@@ -371,3 +374,5 @@ def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_r
     for row in parity.splitlines():
         if row.startswith("| MLP |"):  # MLP-RPO --preset brax: last return and its seeds' range
             assert row.split(" | ")[1] in page, row
+    tuned = sorted(str(p) for p in (root / "results" / "cpu-tuned").iterdir())
+    assert analyze.results_table(tuned) in page  # the tuned grid's table, as analyze.py prints it
