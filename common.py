@@ -541,12 +541,12 @@ def save_checkpoint(path: str | os.PathLike, tree: Any, meta: dict) -> None:
 def load_checkpoint(path: str | os.PathLike, like: Any) -> tuple[Any, dict]:
     """Read a checkpoint into the structure of `like`; returns (tree, meta).
 
+    `like` is a tree, or a function that builds one, called once the file has been read.
     MuJoCo states get the saved fields and like's values for the rest (see resume_state).
     Raises CheckpointError naming the file when it is missing, truncated or corrupt, or
     when its leaves do not match `like` in names, shapes or dtypes.
     """
     path = Path(path)
-    full, like = like, resume_state(like)
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
@@ -556,6 +556,8 @@ def load_checkpoint(path: str | os.PathLike, like: Any) -> tuple[Any, dict]:
     except (zipfile.BadZipFile, ValueError, KeyError, OSError, EOFError) as err:
         raise CheckpointError(f"checkpoint {path} is truncated or corrupt ({err})") from err
 
+    full = like() if callable(like) else like
+    like = resume_state(full)
     expected, treedef = jax.tree_util.tree_flatten_with_path(like)
     names = [jax.tree_util.keystr(key_path) for key_path, _ in expected]
     if names != header["leaf_names"]:
@@ -572,7 +574,8 @@ def load_checkpoint(path: str | os.PathLike, like: Any) -> tuple[Any, dict]:
 
 
 def load_run_checkpoint(run_dir: Path, like: Any, model: str) -> tuple[Any, dict]:
-    """RUN_DIR/checkpoint.npz read into like's structure, refused unless `model` wrote it."""
+    """RUN_DIR/checkpoint.npz read into like's structure (load_checkpoint), refused unless
+    `model` wrote it."""
     path = run_dir / "checkpoint.npz"
     runner, meta = load_checkpoint(path, like)
     if meta.get("model") != model:
@@ -866,16 +869,18 @@ class RunLog:
                          f" ± {record['eval_return_std']:.2f} over its episodes")
 
 
-def open_run(trainer: Any, runner: Any, resume: bool) -> tuple[Any, Path, dict, list[dict]]:
-    """(runner, run dir, config.json's dict, the records so far): a new run directory, or
-    with resume the run's checkpoint and its records."""
+def open_run(trainer: Any, resume: bool) -> tuple[Any, Path, dict, list[dict]]:
+    """(runner, run dir, config.json's dict, the records so far): fresh runners in a new run
+    directory, or with resume the run's checkpoint and its records."""
     cfg, config = trainer.cfg, run_config(trainer)
     if resume:
         run_dir = Path(cfg.run_dir)
-        runner, meta = load_run_checkpoint(run_dir, runner, config["model"])
+        # init compiles once the file has been read: a missing or damaged one fails at once
+        runner, meta = load_run_checkpoint(run_dir, lambda: init_runners(trainer), config["model"])
         if is_main_process():
             write_metrics(run_dir, meta["metrics"])
         return runner, run_dir, config, meta["metrics"]
+    runner = init_runners(trainer)
     if is_main_process():
         return runner, create_run_dir(cfg.run_dir or default_run_dir(trainer), config), config, []
     return runner, Path(cfg.run_dir), config, []
@@ -931,7 +936,7 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
     metrics so far), so it ends exactly as if uninterrupted. In a multi-host run every
     process computes and process 0 alone writes files and console lines.
     """
-    runner, run_dir, config, history = open_run(trainer, init_runners(trainer), resume)
+    runner, run_dir, config, history = open_run(trainer, resume)
     done_chunks = history[-1]["env_steps"] // steps_per_chunk(trainer.cfg) if history else 0
     if is_main_process():
         print("\n".join(header_lines(trainer, config, run_dir, done_chunks if resume else None)))
@@ -966,6 +971,11 @@ def run_main(config_cls: type, make_train: Callable[[Any], Any], description: st
             init_distributed()
         if resume:  # the saved flags; the checkpoint's model is checked when it is read
             cfg = resume_config(config_cls, Path(resume), given)[0]
+        # JAX numbers a program's private functions by what its in-memory trace caches hold,
+        # and the persistent compilation cache keys on those names (jax-ml/jax#38828): from
+        # empty caches, a second run in one process (a test, a notebook) lowers to the same
+        # programs as the first and reuses their compiled code instead of compiling again.
+        jax.clear_caches()
         train(make_train(cfg), resume=bool(resume))
     except CLI_ERRORS as err:
         return report_error(err)

@@ -14,7 +14,7 @@ import pytest
 from scipy.interpolate import BSpline
 
 import common
-from conftest import train_small
+from conftest import fresh_runners, train_small
 import rpo_kan
 import rpo_mlp
 import rpo_sinekan
@@ -190,7 +190,7 @@ def check_end_to_end(module, cfg, runner, run_dir, printed):
     for record in records[1:]:
         assert {"policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction"} <= set(record)
     chex.assert_tree_all_finite(runner.params)
-    initial = common.init_runners(module.make_train(cfg)).params
+    initial = fresh_runners(module, cfg).params
     assert not np.allclose(runner.params["actor"]["layer0"][FIRST_WEIGHT[module]],
                            initial["actor"]["layer0"][FIRST_WEIGHT[module]])
     assert (run_dir / "checkpoint.npz").stat().st_size > 0

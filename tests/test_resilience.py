@@ -18,7 +18,7 @@ import common
 import rpo_kan
 import rpo_trukan as R
 
-from conftest import SMALL, free_port
+from conftest import SMALL, free_port, fresh_runners
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -28,7 +28,7 @@ def finished_run(tmp_path_factory):
     """An uninterrupted small run: its directory and final runner state."""
     run_dir = tmp_path_factory.mktemp("runs") / "full"
     assert R.main(SMALL + ["--run-dir", str(run_dir)]) == 0
-    like = common.init_runners(R.make_train(common.parse_args(R.Config, SMALL)[0]))
+    like = fresh_runners(R, common.parse_args(R.Config, SMALL)[0])
     return run_dir, R.RunnerState(*common_load(run_dir, like))
 
 

@@ -14,7 +14,7 @@ import pytest
 
 import common
 import rpo_trukan as R
-from conftest import SMALL, free_port
+from conftest import SMALL, free_port, fresh_runners
 
 ROOT = Path(__file__).resolve().parents[1]
 TWO_CHUNKS = [a if a != str(8 * 4096) else str(2 * 4096) for a in SMALL]
@@ -150,7 +150,7 @@ def test_two_hosts_with_distributed_match_the_single_process_run(two_devices, tm
         "process 0 alone prints (gloo's own lines aside)"
     single_dir, single = two_devices()
     _same(_records(tmp_path / "multi"), single)
-    like = common.init_runners(R.make_train(common.parse_args(R.Config, args)[0]))
+    like = fresh_runners(R, common.parse_args(R.Config, args)[0])
     chex.assert_trees_all_close(
         common.load_checkpoint(tmp_path / "multi" / "checkpoint.npz", like)[0].params,
         common.load_checkpoint(single_dir / "checkpoint.npz", like)[0].params,
