@@ -376,3 +376,6 @@ def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_r
             assert row.split(" | ")[1] in page, row
     tuned = sorted(str(p) for p in (root / "results" / "cpu-tuned").iterdir())
     assert analyze.results_table(tuned) in page  # the tuned grid's table, as analyze.py prints it
+    import seeds_table
+
+    assert seeds_table.table() in page  # PointMass over six seeds

@@ -1,0 +1,62 @@
+"""PointMass over six seeds (docs/tuning.md): a row per setting, its last eval return on
+seeds 0-2 (the grid's cells), on seeds 3-5 (results/pointmass-seeds) and on all six (mean,
+min - max over the seeds).
+
+    python scripts/seeds_table.py
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import common  # noqa: E402
+
+SEEDS = ROOT / "results/pointmass-seeds"
+# setting: (its run dirs for seeds 0-2, for seeds 3-5); a setting without seeds 0-2 has None
+ROWS = {
+    "Brax PPO": ([f"results/cpu/brax_ppo-PointMass-s{s}" for s in range(3)],
+                 [f"{SEEDS}/brax_ppo-s{s}" for s in (3, 4, 5)]),
+    "MLP, `--preset brax` (tanh)": (["results/cpu-brax/mlp-PointMass"], [f"{SEEDS}/mlp-brax-s3"]),
+    "MLP, `--preset brax --activation silu`": ([f"{SEEDS}/mlp-brax+silu-s0"],
+                                               [f"{SEEDS}/mlp-brax+silu-s3"]),
+    "MLP, `--preset brax --unroll-length 480 --num-minibatches 32`": (
+        [f"{SEEDS}/mlp-brax+batch30720-s0"], [f"{SEEDS}/mlp-brax+batch30720-s3"]),
+    "MLP, `--preset brax --max-std 1.38`": ([f"{SEEDS}/mlp-brax+maxstd1.38-s0"], None),
+    "MLP, `--preset brax --ent-coef 0.003`": (None, [f"{SEEDS}/mlp-brax+ent0.003-s3"]),
+    "MLP, `--preset brax --ent-coef 0.001`": (None, [f"{SEEDS}/mlp-brax+ent0.001-s3"]),
+    "TruKAN-Fixed, `--preset tuned`": (["results/cpu-tuned/trukan-fixed-PointMass"],
+                                       [f"{SEEDS}/trukan-fixed-tuned-s3"]),
+}
+
+
+def last_returns(run_dirs: list[str] | None) -> list[float]:
+    """The last eval return of every seed of these runs (finished at the grid's 307,200 steps)."""
+    if run_dirs is None:
+        return []
+    seeds = next(iter(common.seed_curves(common.load_runs([str(ROOT / d) for d in run_dirs])).values()))
+    assert all(steps[-1] == 307_200 for steps, _ in seeds), run_dirs
+    return [float(returns[-1]) for _, returns in seeds]
+
+
+def cell(returns: list[float]) -> str:
+    if not returns:
+        return "not run yet"
+    return f"{np.mean(returns):.1f} ({min(returns):.1f} - {max(returns):.1f})"
+
+
+def table() -> str:
+    lines = ["| setting | seeds 0-2 | seeds 3-5 | six seeds |", "| --- | --- | --- | --- |"]
+    for name, (first, second) in ROWS.items():
+        a, b = last_returns(first), last_returns(second)
+        both = cell(a + b) if a and b else "not run yet"
+        lines.append(f"| {name} | {cell(a)} | {cell(b)} | {both} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(table())
