@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -101,8 +102,10 @@ class VecEnv:
     episode_length: int = EPISODE_LENGTH
     pool_size: int = 8
 
-    @property
+    @functools.cached_property
     def obs_size(self) -> int:
+        # Playground's observation_size traces a whole env.reset on every read (a second and
+        # more on the CPU; make_train and init read it seven times): read once per env.
         return int(self.env.observation_size)
 
     @property
