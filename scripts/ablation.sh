@@ -31,6 +31,7 @@ declare -A FLAGS=(
   [brax]="--preset brax"
   [brax+no-input-ln]="--preset brax --norm layernorm-hidden"  # TruKAN only
   [brax+tanh]="--preset brax --norm tanh"  # TruKAN only
+  [brax+silu]="--preset brax --activation silu"  # the MLP only: Brax's swish
   [brax-gamma]="--preset brax --gamma 0.97"
   [brax-epochs]="--preset brax --update-epochs 4"
   [brax-ent]="--preset brax --ent-coef 0.002"

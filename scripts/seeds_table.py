@@ -1,6 +1,6 @@
 """PointMass over six seeds (docs/tuning.md): a row per setting, its last eval return on
-seeds 0-2 (the grid's cells), on seeds 3-5 (results/pointmass-seeds) and on all six (mean,
-min - max over the seeds).
+seeds 0-2 (the grid's and the ablation's cells), on seeds 3-5 (results/pointmass-seeds) and
+on all six (mean, min - max over the seeds).
 
     python scripts/seeds_table.py
 """
@@ -22,7 +22,7 @@ ROWS = {
     "Brax PPO": ([f"results/cpu/brax_ppo-PointMass-s{s}" for s in range(3)],
                  [f"{SEEDS}/brax_ppo-s{s}" for s in (3, 4, 5)]),
     "MLP, `--preset brax` (tanh)": (["results/cpu-brax/mlp-PointMass"], [f"{SEEDS}/mlp-brax-s3"]),
-    "MLP, `--preset brax --activation silu`": ([f"{SEEDS}/mlp-brax+silu-s0"],
+    "MLP, `--preset brax --activation silu`": (["results/ablation/brax+silu/mlp-PointMass"],
                                                [f"{SEEDS}/mlp-brax+silu-s3"]),
     "MLP, `--preset brax --unroll-length 480 --num-minibatches 32`": (
         [f"{SEEDS}/mlp-brax+batch30720-s0"], [f"{SEEDS}/mlp-brax+batch30720-s3"]),
