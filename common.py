@@ -939,6 +939,11 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
     metrics so far), so it ends exactly as if uninterrupted. In a multi-host run every
     process computes and process 0 alone writes files and console lines.
     """
+    # JAX numbers a program's private functions by what its in-memory trace caches hold, and
+    # the persistent compilation cache keys on those names (jax-ml/jax#38828): from empty
+    # caches, a second run in one process (a test, a notebook) lowers to the same programs as
+    # the first and reuses their compiled code instead of compiling them again.
+    jax.clear_caches()
     runner, run_dir, config, history = open_run(trainer, resume)
     done_chunks = history[-1]["env_steps"] // steps_per_chunk(trainer.cfg) if history else 0
     if is_main_process():
@@ -974,11 +979,6 @@ def run_main(config_cls: type, make_train: Callable[[Any], Any], description: st
             init_distributed()
         if resume:  # the saved flags; the checkpoint's model is checked when it is read
             cfg = resume_config(config_cls, Path(resume), given)[0]
-        # JAX numbers a program's private functions by what its in-memory trace caches hold,
-        # and the persistent compilation cache keys on those names (jax-ml/jax#38828): from
-        # empty caches, a second run in one process (a test, a notebook) lowers to the same
-        # programs as the first and reuses their compiled code instead of compiling again.
-        jax.clear_caches()
         train(make_train(cfg), resume=bool(resume))
     except CLI_ERRORS as err:
         return report_error(err)

@@ -60,16 +60,16 @@ def train_small(module, run_dir, **flags):
     cfg = module.Config(**{**SMALL_RUN, **flags}, run_dir=str(run_dir))
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        jax.clear_caches()  # as run_main does: the same programs as a CLI run (common.run_main)
         runner, run_dir = common.train(module.make_train(cfg))
     return cfg, runner, run_dir, printed.getvalue()
 
 
 def fresh_runners(module, cfg):
-    """module's initial runners at cfg, built as a run builds them (from empty trace caches,
-    see common.run_main), so that init's program comes from the persistent cache."""
+    """module's initial runners at cfg, built as common.train builds them (from empty trace
+    caches, which it says why), so that init's program comes from the persistent cache."""
+    trainer = module.make_train(cfg)
     jax.clear_caches()
-    return common.init_runners(module.make_train(cfg))
+    return common.init_runners(trainer)
 
 
 @pytest.fixture(scope="session")
