@@ -26,10 +26,15 @@ REFERENCE = {"paper": ROOT / "results/cpu", "brax": ROOT / "results/cpu-brax",
              "tuned": ROOT / "results/cpu-tuned"}
 
 
+def seed_curves_of(run_dirs: list[str]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(env_steps, eval returns) of every seed of these runs, all of one model and task."""
+    return next(iter(common.seed_curves(common.load_runs(run_dirs)).values()))
+
+
 def cell(run_dir: Path) -> str:
     if not (run_dir / "metrics.jsonl").exists():
         return "not run yet"
-    seeds = next(iter(common.seed_curves(common.load_runs([str(run_dir)])).values()))
+    seeds = seed_curves_of([str(run_dir)])
     steps = common.aggregate(seeds)[0]
     last = [returns[len(steps) - 1] for _, returns in seeds]
     peak = [returns[: len(steps)].max() for _, returns in seeds]
@@ -67,7 +72,7 @@ def main() -> int:
 
 
 def cell_of_runs(run_dirs: list[str]) -> str:
-    seeds = next(iter(common.seed_curves(common.load_runs(run_dirs)).values()))
+    seeds = seed_curves_of(run_dirs)
     last = [returns[-1] for _, returns in seeds]
     peak = [returns.max() for _, returns in seeds]
     return f"{np.mean(last):.1f} ({min(last):.1f} - {max(last):.1f}) / {np.mean(peak):.1f}"

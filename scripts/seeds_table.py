@@ -7,14 +7,13 @@ on all six (mean, min - max over the seeds).
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 
+from ablation_table import seed_curves_of
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-import common  # noqa: E402
 
 SEEDS = ROOT / "results/pointmass-seeds"
 # setting: (its run dirs for seeds 0-2, for seeds 3-5); a setting without seeds 0-2 has None
@@ -38,7 +37,7 @@ def last_returns(run_dirs: list[str] | None) -> list[float]:
     """The last eval return of every seed of these runs (finished at the grid's 307,200 steps)."""
     if run_dirs is None:
         return []
-    seeds = next(iter(common.seed_curves(common.load_runs([str(ROOT / d) for d in run_dirs])).values()))
+    seeds = seed_curves_of([str(ROOT / d) for d in run_dirs])
     assert all(steps[-1] == 307_200 for steps, _ in seeds), run_dirs
     return [float(returns[-1]) for _, returns in seeds]
 
