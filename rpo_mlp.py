@@ -41,8 +41,10 @@ BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate":
         "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
         "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
 CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": BRAX}  # the same in every rpo file
-# What a preset sets in this file's network: nothing.
-PRESETS = common.merge_presets(CORE_PRESETS, {})
+# What a preset sets in this file's network: brax and tuned use Brax PPO's SiLU, with which the
+# MLP learns PointMass from every seed (CleanRL's tanh from 2 of 6; docs/tuning.md).
+PRESETS = common.merge_presets(CORE_PRESETS, {"brax": {"activation": "silu"},
+                                              "tuned": {"activation": "silu"}})
 
 
 _flag = common.flag  # a field with its --help text
