@@ -1,9 +1,8 @@
 """SineKAN-RPO: Robust Policy Optimization with SineKAN actor and critic.
 
 One self-contained file (CleanRL style): config -> network -> RPO core -> make_train -> main.
-From common.py come only the env, the evaluator and the host-side run harness (CLI,
-eval/checkpoint/log loop, resume, sharding), which is the same for every model. rpo_trukan.py,
-rpo_kan.py, rpo_sinekan.py and rpo_mlp.py differ only in the network section and its flags.
+From common.py come only the env, the evaluator and the host-side run harness (CLI, the
+eval/checkpoint/log loop, resume, sharding). The rpo_*.py files differ only in their network.
 
     python rpo_sinekan.py --task run
 """
@@ -19,9 +18,7 @@ import jax.numpy as jnp
 
 import common
 
-# =============================================================================================
-# Config
-# =============================================================================================
+# === Config ==================================================================================
 
 # The paper's per-task settings (stand / walk / run); any other task uses walk's.
 TASK_DEFAULTS = {
@@ -30,12 +27,10 @@ TASK_DEFAULTS = {
     "run": {"zeta": 0.2, "ent_coef": 2e-3, "learning_rate": 1e-3},
 }
 
-# --preset NAME: flag values set together (an explicit flag still wins; config.json records
-# them as preset_flags; docs/tuning.md measured them). paper: the defaults below. brax:
-# Playground's Brax PPO settings for DM Control in this core's flags, the parity check: its
-# discount, unroll, entropy cost, clip, Adam, raw rewards x 10 and unclipped value loss, and
-# its minibatch size (num_envs / 2 x 30 samples) and 16 epochs, so as many gradient steps per
-# env step. tuned: what the ablation found best across tasks for the KAN models.
+# --preset NAME sets these flags together, an explicit flag wins (docs/tuning.md measured
+# them). paper: the defaults below. brax: Playground's Brax PPO for DM Control in this core's
+# flags (the parity check), with its minibatch (num_envs / 2 x 30) and 16 epochs, so as many
+# gradient steps per env step. tuned: what the ablation found best for the KAN models.
 BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate": 1,
         "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0, "learning_rate": 1e-3,
         "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
@@ -62,13 +57,11 @@ class Config:
     unroll_length: int = _flag(16, "env steps per env per collected batch")
     num_minibatches: int = _flag(32, "minibatches per collected batch")
     accumulate: int = _flag(8, "minibatches whose gradients are averaged into one AdamW step")
-    update_epochs: int = _flag(1, "passes over each collected batch (1: the paper's four AdamW "
-                                  "steps per batch, 32 minibatches / 8 accumulated)")
+    update_epochs: int = _flag(1, "passes over each collected batch (the paper: 1, 4 AdamW steps)")
     gamma: float = _flag(0.97, "discount")
     gae_lambda: float = _flag(0.95, "GAE lambda")
     normalize_rewards: bool = _flag(True, "divide rewards by the running std of the discounted "
-                                          "return (CleanRL's NormalizeReward), so the value "
-                                          "clip is in units of the return's spread")
+                                          "return (CleanRL), so the value clip is in its units")
     reward_scale: float = _flag(1.0, "multiply rewards by this before GAE (Brax PPO's "
                                      "reward_scaling; --normalize-rewards divides it out again)")
     clip_eps: float = _flag(0.2, "PPO ratio clip and value clip")
@@ -78,11 +71,9 @@ class Config:
     ent_coef: float | None = _flag(None, "entropy bonus (task default 3e-3/2e-3/2e-3)")
     zeta: float | None = _flag(None, "RPO perturbation z ~ U(-zeta, zeta) (task default "
                                      "0.001/0.1/0.2)")
-    perturb: str = _flag("rollout", "rollout: the paper's Algorithm 1, actions sampled from "
-                                    "N(mu+z, sigma) in the rollout, loss on the unperturbed "
-                                    "N(mu, sigma); update: original RPO/CleanRL, unperturbed "
-                                    "rollout, fresh z added to mu in every loss evaluation",
-                         choices=("rollout", "update"))
+    perturb: str = _flag("rollout", "rollout: the paper's Algorithm 1, actions from "
+                         "N(mu+z, sigma), loss on N(mu, sigma); update: RPO/CleanRL, a fresh z "
+                         "added to mu in every loss evaluation", choices=("rollout", "update"))
     learning_rate: float | None = _flag(None, "AdamW learning rate (task default 2e-5/1e-3/1e-3)")
     adam_b1: float = _flag(0.9, "AdamW beta1")
     adam_b2: float = _flag(0.99, "AdamW beta2")
@@ -125,9 +116,7 @@ def validate(cfg: Config) -> None:
     validate_network(cfg)
 
 
-# =============================================================================================
-# Network: SineKAN (Reinhardt et al.)
-# =============================================================================================
+# === Network: SineKAN (Reinhardt et al.) =====================================================
 
 # Constants of the SineKAN phase-grid scale R(G) = prod_{n=1}^{G-1} (A n^-K + C).
 PHASE_A, PHASE_K, PHASE_C = 0.9724108095811765, 0.9884401790754128, 0.999449553483052
@@ -268,10 +257,7 @@ def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
     return h.reshape(lead + h.shape[-1:])
 
 
-# =============================================================================================
-# RPO core (identical in every rpo_*.py file)
-# =============================================================================================
-
+# === RPO core (identical in every rpo_*.py file) =============================================
 
 def network_sizes(obs_size: int, action_size: int, hidden: int, cfg: Config,
                   knots: bool = True) -> tuple[int, int]:
@@ -293,10 +279,9 @@ def choose_hidden(obs_size: int, action_size: int, cfg: Config) -> int:
 
 
 def policy_mean_std(actor: dict, obs: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
-    # A bounded std: actions are clipped to [-1, 1], so a wider Gaussian costs the policy
-    # nothing while the entropy bonus pays for it, and an unbounded std grows without end
-    # (measured: mean log-std ~12 after 27M HumanoidWalk steps with softplus). Bounding it
-    # also keeps exp of a polynomial KAN output out of the picture.
+    # A bounded std: actions are clipped to [-1, 1], so a wider Gaussian costs the policy nothing
+    # while the entropy bonus pays for it, and an unbounded one grows without end (mean log-std
+    # ~12 after 27M HumanoidWalk steps with softplus); it also keeps exp of a KAN output away.
     mean, raw_std = jnp.split(apply_network(actor, obs, cfg), 2, axis=-1)
     return mean, cfg.min_std + (cfg.max_std - cfg.min_std) * jax.nn.sigmoid(raw_std)
 
@@ -320,12 +305,9 @@ def rpo_noise(key: jax.Array, shape: tuple, zeta: float) -> jax.Array:
 
 
 def gae_advantages(rewards, values, next_values, terminated, done, gamma, lam):
-    """Generalised advantage estimates over a (T, N) rollout; returns (advantages, returns).
-
-    next_values[t] is V of the observation that step t reached (before any auto-reset):
-    it is bootstrapped at a time-limit truncation and cut at a termination, and the
-    recursion stops at every episode end (done = terminated or truncated).
-    """
+    """GAE over a (T, N) rollout -> (advantages, returns). next_values[t] is V of the obs that
+    step t reached (before any auto-reset): bootstrapped at a time-limit truncation, cut at a
+    termination; the recursion stops at every episode end (done = terminated or truncated)."""
     not_terminated = 1.0 - terminated.astype(values.dtype)
     not_done = 1.0 - done.astype(values.dtype)
     deltas = rewards + gamma * not_terminated * next_values - values
@@ -401,11 +383,8 @@ def adamw_init(params: Any) -> AdamState:
 
 
 def adamw_update(grads, state: AdamState, params, learning_rates, decay_mask, cfg: Config):
-    """One AdamW step with a per-leaf learning rate and decay mask (trees like params).
-
-    Adam is elementwise, so leaves with their own learning rate behave exactly as a
-    separate AdamW optimiser for that parameter group.
-    """
+    """One AdamW step with a per-leaf learning rate and decay mask (trees like params). Adam
+    is elementwise, so a leaf's own rate acts exactly as a separate optimiser for its group."""
     count = state.count + 1
     mu = jax.tree_util.tree_map(lambda m, g: cfg.adam_b1 * m + (1 - cfg.adam_b1) * g,
                                 state.mu, grads)
@@ -444,10 +423,7 @@ def clip_by_global_norm(grads: Any, max_norm: float) -> tuple[Any, jax.Array]:
     return jax.tree_util.tree_map(lambda g: g * scale, grads), norm
 
 
-# =============================================================================================
-# Training loop
-# =============================================================================================
-
+# === Training loop ===========================================================================
 
 class RunnerState(NamedTuple):
     params: dict  # {"actor": ..., "critic": ...}
@@ -607,10 +583,7 @@ def make_train(cfg: Config) -> Trainer:
                    evaluate)
 
 
-# =============================================================================================
-# Command line: common.run_main (flags, start or resume, the eval/checkpoint/log loop)
-# =============================================================================================
-
+# === Command line: common.run_main (flags, start or resume, the eval/checkpoint/log loop) ====
 
 def main(argv: list[str] | None = None) -> int:
     return common.run_main(Config, make_train, __doc__.split("\n\n")[0], PRESETS, argv)

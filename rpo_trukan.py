@@ -1,9 +1,8 @@
 """TruKAN-RPO: Robust Policy Optimization with truncated-power-basis KAN actor and critic.
 
 One self-contained file (CleanRL style): config -> network -> RPO core -> make_train -> main.
-From common.py come only the env, the evaluator and the host-side run harness (CLI,
-eval/checkpoint/log loop, resume, sharding), which is the same for every model. rpo_trukan.py,
-rpo_kan.py, rpo_sinekan.py and rpo_mlp.py differ only in the network section and its flags.
+From common.py come only the env, the evaluator and the host-side run harness (CLI, the
+eval/checkpoint/log loop, resume, sharding). The rpo_*.py files differ only in their network.
 
     python rpo_trukan.py --learnable-knots --task run
 """
@@ -19,9 +18,7 @@ import jax.numpy as jnp
 
 import common
 
-# =============================================================================================
-# Config
-# =============================================================================================
+# === Config ==================================================================================
 
 # The paper's per-task settings (stand / walk / run); any other task uses walk's.
 TASK_DEFAULTS = {
@@ -30,12 +27,10 @@ TASK_DEFAULTS = {
     "run": {"zeta": 0.2, "ent_coef": 2e-3, "learning_rate": 1e-3},
 }
 
-# --preset NAME: flag values set together (an explicit flag still wins; config.json records
-# them as preset_flags; docs/tuning.md measured them). paper: the defaults below. brax:
-# Playground's Brax PPO settings for DM Control in this core's flags, the parity check: its
-# discount, unroll, entropy cost, clip, Adam, raw rewards x 10 and unclipped value loss, and
-# its minibatch size (num_envs / 2 x 30 samples) and 16 epochs, so as many gradient steps per
-# env step. tuned: what the ablation found best across tasks for the KAN models.
+# --preset NAME sets these flags together, an explicit flag wins (docs/tuning.md measured
+# them). paper: the defaults below. brax: Playground's Brax PPO for DM Control in this core's
+# flags (the parity check), with its minibatch (num_envs / 2 x 30) and 16 epochs, so as many
+# gradient steps per env step. tuned: what the ablation found best for the KAN models.
 BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate": 1,
         "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0, "learning_rate": 1e-3,
         "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
@@ -62,13 +57,11 @@ class Config:
     unroll_length: int = _flag(16, "env steps per env per collected batch")
     num_minibatches: int = _flag(32, "minibatches per collected batch")
     accumulate: int = _flag(8, "minibatches whose gradients are averaged into one AdamW step")
-    update_epochs: int = _flag(1, "passes over each collected batch (1: the paper's four AdamW "
-                                  "steps per batch, 32 minibatches / 8 accumulated)")
+    update_epochs: int = _flag(1, "passes over each collected batch (the paper: 1, 4 AdamW steps)")
     gamma: float = _flag(0.97, "discount")
     gae_lambda: float = _flag(0.95, "GAE lambda")
     normalize_rewards: bool = _flag(True, "divide rewards by the running std of the discounted "
-                                          "return (CleanRL's NormalizeReward), so the value "
-                                          "clip is in units of the return's spread")
+                                          "return (CleanRL), so the value clip is in its units")
     reward_scale: float = _flag(1.0, "multiply rewards by this before GAE (Brax PPO's "
                                      "reward_scaling; --normalize-rewards divides it out again)")
     clip_eps: float = _flag(0.2, "PPO ratio clip and value clip")
@@ -78,11 +71,9 @@ class Config:
     ent_coef: float | None = _flag(None, "entropy bonus (task default 3e-3/2e-3/2e-3)")
     zeta: float | None = _flag(None, "RPO perturbation z ~ U(-zeta, zeta) (task default "
                                      "0.001/0.1/0.2)")
-    perturb: str = _flag("rollout", "rollout: the paper's Algorithm 1, actions sampled from "
-                                    "N(mu+z, sigma) in the rollout, loss on the unperturbed "
-                                    "N(mu, sigma); update: original RPO/CleanRL, unperturbed "
-                                    "rollout, fresh z added to mu in every loss evaluation",
-                         choices=("rollout", "update"))
+    perturb: str = _flag("rollout", "rollout: the paper's Algorithm 1, actions from "
+                         "N(mu+z, sigma), loss on N(mu, sigma); update: RPO/CleanRL, a fresh z "
+                         "added to mu in every loss evaluation", choices=("rollout", "update"))
     learning_rate: float | None = _flag(None, "AdamW learning rate (task default 2e-5/1e-3/1e-3)")
     adam_b1: float = _flag(0.9, "AdamW beta1")
     adam_b2: float = _flag(0.99, "AdamW beta2")
@@ -103,17 +94,14 @@ class Config:
     num_knots: int = _flag(5, "number of knots K per edge")
     knot_low: float = _flag(-1.0, "lower end of the knot range")
     knot_high: float = _flag(1.0, "upper end of the knot range")
-    learnable_knots: bool = _flag(False, "train the knots (kept strictly increasing inside the "
-                                         "range by a cumulative-softmax reparameterisation)")
-    knots: str = _flag("shared", "shared: one knot sequence per input for all outputs; "
-                                 "per-output: one per (input, output) edge",
-                       choices=("shared", "per-output"))
+    learnable_knots: bool = _flag(False, "train the knots (kept in order by a cumulative softmax)")
+    knots: str = _flag("shared", "shared: one knot sequence per input for all outputs; per-output: "
+                       "one per (input, output) edge", choices=("shared", "per-output"))
     slow_lr_scale: float = _flag(0.1, "learning-rate multiplier for the knots")
     norm: str = _flag("layernorm", "what bounds each layer's inputs for the powers: layernorm "
-                      "(the paper: a LayerNorm before every layer), layernorm-hidden (none before "
-                      "the first layer, whose inputs the obs normaliser bounds), tanh (tanh of "
-                      "each input: inside the knots' range, each input keeps its own scale) or "
-                      "none", choices=("layernorm", "layernorm-hidden", "tanh", "none"))
+                      "(the paper's, before every layer), layernorm-hidden (none before the "
+                      "first), tanh (of each input, which keeps its own scale) or none",
+                      choices=("layernorm", "layernorm-hidden", "tanh", "none"))
 
     def resolved(self) -> "Config":
         """Fill the per-task defaults that were left unset."""
@@ -136,9 +124,7 @@ def validate(cfg: Config) -> None:
     validate_network(cfg)
 
 
-# =============================================================================================
-# Network: TruKAN (truncated power basis KAN)
-# =============================================================================================
+# === Network: TruKAN (truncated power basis KAN) =============================================
 
 def model_name(cfg: Config) -> str:
     return f"TruKAN-{'Learnable' if cfg.learnable_knots else 'Fixed'}"
@@ -167,16 +153,14 @@ def fixed_knots(cfg: Config) -> jax.Array:
 
 
 def knots_from_logits(logits: jax.Array, cfg: Config) -> jax.Array:
-    """(..., K+1) logits -> (..., K) knots, strictly increasing inside (lo, hi): the K+1
-    softmax weights are positive gaps summing to 1, so the first K partial sums lie strictly
-    inside (0, 1) in increasing order; equal logits give exactly fixed_knots."""
+    """(..., K+1) logits -> (..., K) knots strictly increasing inside (lo, hi): partial sums
+    of K+1 positive gaps summing to 1 (softmax); equal logits give fixed_knots."""
     gaps = jax.nn.softmax(logits, axis=-1)
     return cfg.knot_low + (cfg.knot_high - cfg.knot_low) * jnp.cumsum(gaps, axis=-1)[..., :-1]
 
 
 def powers_of(x: jax.Array, order: int) -> list[jax.Array]:
-    """[x^0, .., x^k] by repeated products (x ** arange(k+1), an array of exponents, lowers to
-    exp and log and costs 3x the forward pass)."""
+    """[x^0, .., x^k] by repeated products (x ** an exponent array lowers to exp and log: 3x)."""
     terms = [jnp.ones_like(x)]
     for _ in range(order):
         terms.append(terms[-1] * x)
@@ -196,14 +180,13 @@ def truncated_terms(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
 
 
 def trukan_basis(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
-    """x (B, I), knots (I, K) or (I, O, K) -> [x^0..x^k, relu(x - t_j)^k] per edge,
-    (B, I, k+1+K) or (B, I, O, k+1+K)."""
+    """x (B, I), knots (I, K) or (I, O, K) -> the basis per edge, (B, I, [O,] k+1+K)."""
     if knots.ndim == 2:
         return shared_basis_by_term(x, knots, order).swapaxes(1, 2)
     truncated = truncated_terms(x, knots, order)
-    powers = jnp.stack(powers_of(x[:, :, None], order), axis=-1)
-    powers = jnp.broadcast_to(powers, truncated.shape[:-1] + powers.shape[-1:])
-    return jnp.concatenate([powers, truncated], axis=-1)
+    powers = jnp.stack(powers_of(x[:, :, None], order), axis=-1)  # (B, I, 1, k+1)
+    return jnp.concatenate([jnp.broadcast_to(powers, truncated.shape[:-1] + (order + 1,)),
+                            truncated], axis=-1)
 
 
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
@@ -226,16 +209,14 @@ def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, norm: boo
 
 
 def layer_knots(layer: dict, cfg: Config) -> jax.Array:
-    fan_in, fan_out, _ = layer["coef"].shape
     if cfg.learnable_knots:
         return knots_from_logits(layer["knot_logits"], cfg)
-    edges = (fan_in,) if cfg.knots == "shared" else (fan_in, fan_out)
+    edges = layer["coef"].shape[:1 if cfg.knots == "shared" else 2]  # (I,) or (I, O)
     return jnp.broadcast_to(fixed_knots(cfg), edges + (cfg.num_knots,))
 
 
 def bounded_inputs(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
-    """The layer's inputs as its powers see them (--norm): LayerNormed where the layer has a
-    LayerNorm, else tanh'd or as they are."""
+    """The inputs as the powers see them (--norm): LayerNormed, tanh'd or as they are."""
     if "ln_scale" in layer:
         return layer_norm(x, layer["ln_scale"], layer["ln_bias"])
     return jnp.tanh(x) if cfg.norm == "tanh" else x
@@ -255,11 +236,9 @@ def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
 
 
 def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
-    """One layer's edges for `analyze.py edges`: x (B, I) its inputs -> the values the edges
-    see (after the LayerNorm) and phi, a function (G, I) -> (G, I, O) evaluating every
-    phi_io(u) = sum_f coef_iof basis_f(u) (the bias belongs to the node), with the knots."""
-    u = bounded_inputs(layer, x, cfg)
-    knots = layer_knots(layer, cfg)
+    """For edges.png: x (B, I) -> the values the edges see (bounded_inputs), the knots and phi,
+    (G, I) -> (G, I, O), every phi_io(u) = sum_f coef_iof basis_f(u) (the bias is the node's)."""
+    u, knots = bounded_inputs(layer, x, cfg), layer_knots(layer, cfg)
     pattern = "gif,iof->gio" if knots.ndim == 2 else "giof,iof->gio"
     return {"inputs": u, "knots": knots,
             "initial_knots": jnp.broadcast_to(fixed_knots(cfg), knots.shape),
@@ -270,8 +249,7 @@ def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
 def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
     sizes = [in_size, hidden, hidden, out_size]
     keys = jax.random.split(key, 3)
-    norm = [cfg.norm == "layernorm" or (cfg.norm == "layernorm-hidden" and i > 0)
-            for i in range(3)]
+    norm = [cfg.norm == "layernorm"] + [cfg.norm in ("layernorm", "layernorm-hidden")] * 2
     return {f"layer{i}": init_layer(keys[i], sizes[i], sizes[i + 1], cfg, norm[i])
             for i in range(3)}
 
@@ -285,10 +263,7 @@ def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
     return h.reshape(lead + h.shape[-1:])
 
 
-# =============================================================================================
-# RPO core (identical in every rpo_*.py file)
-# =============================================================================================
-
+# === RPO core (identical in every rpo_*.py file) =============================================
 
 def network_sizes(obs_size: int, action_size: int, hidden: int, cfg: Config,
                   knots: bool = True) -> tuple[int, int]:
@@ -310,10 +285,9 @@ def choose_hidden(obs_size: int, action_size: int, cfg: Config) -> int:
 
 
 def policy_mean_std(actor: dict, obs: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
-    # A bounded std: actions are clipped to [-1, 1], so a wider Gaussian costs the policy
-    # nothing while the entropy bonus pays for it, and an unbounded std grows without end
-    # (measured: mean log-std ~12 after 27M HumanoidWalk steps with softplus). Bounding it
-    # also keeps exp of a polynomial KAN output out of the picture.
+    # A bounded std: actions are clipped to [-1, 1], so a wider Gaussian costs the policy nothing
+    # while the entropy bonus pays for it, and an unbounded one grows without end (mean log-std
+    # ~12 after 27M HumanoidWalk steps with softplus); it also keeps exp of a KAN output away.
     mean, raw_std = jnp.split(apply_network(actor, obs, cfg), 2, axis=-1)
     return mean, cfg.min_std + (cfg.max_std - cfg.min_std) * jax.nn.sigmoid(raw_std)
 
@@ -337,12 +311,9 @@ def rpo_noise(key: jax.Array, shape: tuple, zeta: float) -> jax.Array:
 
 
 def gae_advantages(rewards, values, next_values, terminated, done, gamma, lam):
-    """Generalised advantage estimates over a (T, N) rollout; returns (advantages, returns).
-
-    next_values[t] is V of the observation that step t reached (before any auto-reset):
-    it is bootstrapped at a time-limit truncation and cut at a termination, and the
-    recursion stops at every episode end (done = terminated or truncated).
-    """
+    """GAE over a (T, N) rollout -> (advantages, returns). next_values[t] is V of the obs that
+    step t reached (before any auto-reset): bootstrapped at a time-limit truncation, cut at a
+    termination; the recursion stops at every episode end (done = terminated or truncated)."""
     not_terminated = 1.0 - terminated.astype(values.dtype)
     not_done = 1.0 - done.astype(values.dtype)
     deltas = rewards + gamma * not_terminated * next_values - values
@@ -418,11 +389,8 @@ def adamw_init(params: Any) -> AdamState:
 
 
 def adamw_update(grads, state: AdamState, params, learning_rates, decay_mask, cfg: Config):
-    """One AdamW step with a per-leaf learning rate and decay mask (trees like params).
-
-    Adam is elementwise, so leaves with their own learning rate behave exactly as a
-    separate AdamW optimiser for that parameter group.
-    """
+    """One AdamW step with a per-leaf learning rate and decay mask (trees like params). Adam
+    is elementwise, so a leaf's own rate acts exactly as a separate optimiser for its group."""
     count = state.count + 1
     mu = jax.tree_util.tree_map(lambda m, g: cfg.adam_b1 * m + (1 - cfg.adam_b1) * g,
                                 state.mu, grads)
@@ -461,10 +429,7 @@ def clip_by_global_norm(grads: Any, max_norm: float) -> tuple[Any, jax.Array]:
     return jax.tree_util.tree_map(lambda g: g * scale, grads), norm
 
 
-# =============================================================================================
-# Training loop
-# =============================================================================================
-
+# === Training loop ===========================================================================
 
 class RunnerState(NamedTuple):
     params: dict  # {"actor": ..., "critic": ...}
@@ -624,10 +589,7 @@ def make_train(cfg: Config) -> Trainer:
                    evaluate)
 
 
-# =============================================================================================
-# Command line: common.run_main (flags, start or resume, the eval/checkpoint/log loop)
-# =============================================================================================
-
+# === Command line: common.run_main (flags, start or resume, the eval/checkpoint/log loop) ====
 
 def main(argv: list[str] | None = None) -> int:
     return common.run_main(Config, make_train, __doc__.split("\n\n")[0], PRESETS, argv)
