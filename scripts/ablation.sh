@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The RPO ablation (docs/tuning.md): one setting changed at a time from the paper's preset
-# toward Brax PPO's, and from the brax preset back toward the paper's, on the CPU grid's
-# tasks and size (64 envs, 307,200 steps, 3 seeds in one program, 16 eval episodes).
+# toward Brax PPO's, from the brax preset back toward the paper's and from tuned toward RPO's
+# perturbation, on the CPU grid's tasks and size (64 envs, 307,200 steps, 3 seeds in one
+# program, 16 eval episodes).
 #
 #   bash scripts/ablation.sh [SETTING ...]      (default: every setting below)
 #   MODELS="mlp trukan-fixed" TASKS="PointMass CartpoleSwingup WalkerWalk" bash scripts/ablation.sh
@@ -31,12 +32,14 @@ declare -A FLAGS=(
   [brax]="--preset brax"
   [brax+no-input-ln]="--preset brax --norm layernorm-hidden"  # TruKAN only
   [brax+tanh]="--preset brax --norm tanh"  # TruKAN only
-  [brax+silu]="--preset brax --activation silu"  # the MLP only: Brax's swish
+  [brax+cleanrl-tanh]="--preset brax --activation tanh"  # the MLP only: CleanRL's tanh
   [brax-gamma]="--preset brax --gamma 0.97"
   [brax-epochs]="--preset brax --update-epochs 4"
   [brax-ent]="--preset brax --ent-coef 0.002"
   [brax-zeta]="--preset brax --zeta 0.1"
   [brax-rewards]="--preset brax --normalize-rewards --reward-scale 1 --clip-value"
+  [tuned+zeta]="--preset tuned --zeta 0.1"  # RPO's perturbation at the walk task's zeta
+  [tuned+zeta+rollout]="--preset tuned --zeta 0.1 --perturb rollout"  # and Algorithm 1's placement
 )
 declare -A FILE=([mlp]=rpo_mlp.py [trukan-fixed]=rpo_trukan.py [kan]=rpo_kan.py
                  [sinekan]=rpo_sinekan.py [trukan-learnable]="rpo_trukan.py --learnable-knots")

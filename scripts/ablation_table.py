@@ -55,6 +55,7 @@ def main() -> int:
     ablation = ROOT / "results/ablation"
     settings = ["paper"] + sorted(p.name for p in ablation.glob("paper+*"))
     settings += ["brax"] + sorted(p.name for p in ablation.glob("brax[+-]*")) + ["tuned"]
+    settings += sorted(p.name for p in ablation.glob("tuned[+-]*"))
     header = "| setting | " + " | ".join(TASKS) + " |\n| --- |" + " --- |" * len(TASKS)
     brax = []
     for task in TASKS:
