@@ -38,6 +38,10 @@ declare -A FLAGS=(
   [brax-ent]="--preset brax --ent-coef 0.002"
   [brax-zeta]="--preset brax --zeta 0.1"
   [brax-rewards]="--preset brax --normalize-rewards --reward-scale 1 --clip-value"
+  [tuned-gamma]="--preset tuned --gamma 0.97"
+  [tuned-epochs]="--preset tuned --update-epochs 4"
+  [tuned-ent]="--preset tuned --ent-coef 0.002"
+  [tuned-rewards]="--preset tuned --normalize-rewards --reward-scale 1 --clip-value"
   [tuned+zeta]="--preset tuned --zeta 0.1"  # RPO's perturbation at the walk task's zeta
   [tuned+zeta+rollout]="--preset tuned --zeta 0.1 --perturb rollout"  # and Algorithm 1's placement
 )

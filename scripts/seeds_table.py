@@ -16,18 +16,19 @@ from ablation_table import seed_curves_of
 ROOT = Path(__file__).resolve().parents[1]
 
 SEEDS = ROOT / "results/pointmass-seeds"
-# setting: (its run dirs for seeds 0-2, for seeds 3-5); a setting without seeds 0-2 has None
+# setting: (its run dirs for seeds 0-2, for seeds 3-5), None where not run; "tanh, FLAGS" is
+# `--preset brax --activation tanh FLAGS` (these ran before the brax preset set SiLU)
 ROWS = {
     "Brax PPO": ([f"results/cpu/brax_ppo-PointMass-s{s}" for s in range(3)],
                  [f"{SEEDS}/brax_ppo-s{s}" for s in (3, 4, 5)]),
-    "MLP, `--preset brax` (tanh)": (["results/cpu-brax/mlp-PointMass"], [f"{SEEDS}/mlp-brax-s3"]),
-    "MLP, `--preset brax --activation silu`": (["results/ablation/brax+silu/mlp-PointMass"],
-                                               [f"{SEEDS}/mlp-brax+silu-s3"]),
-    "MLP, `--preset brax --unroll-length 480 --num-minibatches 32`": (
+    "MLP, `--preset brax` (SiLU)": (["results/cpu-brax/mlp-PointMass"], [f"{SEEDS}/mlp-brax-s3"]),
+    "MLP, `--preset brax --activation tanh` (CleanRL's)": (
+        ["results/ablation/brax+cleanrl-tanh/mlp-PointMass"], [f"{SEEDS}/mlp-brax+cleanrl-tanh-s3"]),
+    "MLP, tanh, `--unroll-length 480 --num-minibatches 32`": (
         [f"{SEEDS}/mlp-brax+batch30720-s0"], [f"{SEEDS}/mlp-brax+batch30720-s3"]),
-    "MLP, `--preset brax --max-std 1.38`": ([f"{SEEDS}/mlp-brax+maxstd1.38-s0"], None),
-    "MLP, `--preset brax --ent-coef 0.003`": (None, [f"{SEEDS}/mlp-brax+ent0.003-s3"]),
-    "MLP, `--preset brax --ent-coef 0.001`": (None, [f"{SEEDS}/mlp-brax+ent0.001-s3"]),
+    "MLP, tanh, `--max-std 1.38`": ([f"{SEEDS}/mlp-brax+maxstd1.38-s0"], None),
+    "MLP, tanh, `--ent-coef 0.003`": (None, [f"{SEEDS}/mlp-brax+ent0.003-s3"]),
+    "MLP, tanh, `--ent-coef 0.001`": (None, [f"{SEEDS}/mlp-brax+ent0.001-s3"]),
     "TruKAN-Fixed, `--preset tuned`": (["results/cpu-tuned/trukan-fixed-PointMass"],
                                        [f"{SEEDS}/trukan-fixed-tuned-s3"]),
 }
