@@ -26,11 +26,52 @@ import numpy as np
 import common
 from common import CheckpointError
 
-# ---------------------------------------------------------------------------------------------
-# The results table
-# ---------------------------------------------------------------------------------------------
+# === Runs side by side: the plot and the results table =======================================
 
 PAPER_MODELS = ("TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN")
+
+
+def load_runs(run_dirs: list[str]) -> dict[tuple[str, str], list[list[dict]]]:
+    """{(task, model): [the metrics records of each run]} from run directories; a record
+    without a seed takes its run's."""
+    runs: dict[tuple[str, str], list[list[dict]]] = {}
+    for run_dir in run_dirs:
+        config = common.read_run_config(Path(run_dir))
+        records = [{"seed": config.get("seed"), **r} for r in common.read_metrics(run_dir)]
+        runs.setdefault((config.get("task", "?"), config.get("model", "?")), []).append(records)
+    return runs
+
+
+def cell_curves(runs: dict[tuple[str, str], list[list[dict]]]
+                ) -> dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]]:
+    """{(task, model): [(env_steps, eval_return_mean) per run and seed]} from load_runs."""
+    return {key: [curve for run in runs_of_key for curve in common.seed_curves(run)]
+            for key, runs_of_key in runs.items()}
+
+
+def task_order(task: str):
+    order = list(common.HUMANOID_TASKS)
+    return (order.index(task) if task in order else len(order), task)
+
+
+def plot_runs(run_dirs: list[str], out: str) -> None:
+    """One panel per task, one curve per model (common.draw_curve: the mean over seeds,
+    shaded over their min-max, or over its episodes' for a one-seed curve)."""
+    runs = load_runs(run_dirs)
+    curves, plt = cell_curves(runs), common.pyplot()
+    tasks = sorted({task for task, _ in curves}, key=task_order)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        models = sorted(model for curve_task, model in curves if curve_task == task)
+        for model in models:
+            common.draw_curve(ax, model, curves[(task, model)], runs[(task, model)][0])
+        title = common.HUMANOID_TASKS.get(task, task)
+        if len(models) == 1:
+            title = f"{models[0]} on {title}, {common.seeds_text(len(curves[(task, models[0])]))}"
+        common.finish_axes(ax, title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
 
 
 def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
@@ -38,15 +79,15 @@ def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
     seed's peak (mean over seeds, min - max over them), seeds, steps reached (at which every
     seed has an eval), training steps/s, wall time and the cards that ran it. With
     paper_grid, the paper's cells that have no run say "not run yet"."""
-    runs = common.load_runs(run_dirs)
-    curves = common.seed_curves(runs)
+    runs = load_runs(run_dirs)
+    curves = cell_curves(runs)
     cells = set(curves)
     if paper_grid:
         cells |= {(task, model) for task in common.HUMANOID_TASKS for model in PAPER_MODELS}
         cells |= {(task, "MLP") for task in common.HUMANOID_TASKS}  # rpo_mlp.py: our control
         cells.add(("walk", "Brax-PPO"))  # brax_ppo.py: Playground's own PPO on HumanoidWalk
     tables = []
-    for task in sorted({task for task, _ in cells}, key=common.task_order):
+    for task in sorted({task for task, _ in cells}, key=task_order):
         lines = [f"#### {common.HUMANOID_TASKS.get(task, task)}", "",
                  "| model | last eval return | peak eval return | seeds | steps reached | "
                  "train steps/s | wall time | card |", "| --- |" + " --- |" * 7]
@@ -102,10 +143,7 @@ def run_cards(runs_of_key: list[list[dict]]) -> str:
 
 
 
-# ---------------------------------------------------------------------------------------------
-# A trained run: its rpo file, its checkpoint, its last evaluation episode
-# ---------------------------------------------------------------------------------------------
-
+# === A trained run: its rpo file, its checkpoint, its last evaluation episode ================
 
 def run_module(run_dir: Path):
     """The rpo_*.py module that wrote a run directory (config.json names it)."""
@@ -139,10 +177,7 @@ def evaluation_episode(trainer: Any, runner: Any, env_steps: int) -> dict:
     return common.seed_slice(jax.device_get(stats["episode"]))
 
 
-# ---------------------------------------------------------------------------------------------
-# Rendering
-# ---------------------------------------------------------------------------------------------
-
+# === Rendering ===============================================================================
 
 def render_frames(trainer: Any, qpos: np.ndarray, width: int, height: int,
                   camera: int | str) -> list[np.ndarray]:
@@ -195,13 +230,10 @@ def write_video(frames: list[np.ndarray], out: Path, fps: float) -> Path:
     return out
 
 
-# ---------------------------------------------------------------------------------------------
-# The command line
-# ---------------------------------------------------------------------------------------------
-
+# === The command line ========================================================================
 
 def plot_command(args: argparse.Namespace) -> str:
-    common.plot_runs(args.run_dirs, args.out)
+    plot_runs(args.run_dirs, args.out)
     return f"wrote {args.out}"
 
 

@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{MODEL} on {common.resolve_task(args.task)}: {config.num_envs} envs, "
           f"{args.total_steps:,} steps, run dir {run_dir}")
     run(args.task, config, log, args.seed)
-    common.plot_runs([str(run_dir)], run_dir / "learning_curve.png")
+    common.plot_learning_curve(run_dir)
     print(f"done in {common.format_seconds(time.time() - start)}; wrote {run_dir}")
     return 0
 

@@ -38,9 +38,7 @@ def gl_backend() -> str:
 
 os.environ.setdefault("MUJOCO_GL", gl_backend())  # read once, when mujoco is first imported
 
-# ---------------------------------------------------------------------------------------------
-# Env
-# ---------------------------------------------------------------------------------------------
+# === Env =====================================================================================
 
 HUMANOID_TASKS = {"stand": "HumanoidStand", "walk": "HumanoidWalk", "run": "HumanoidRun"}
 EPISODE_LENGTH = 1000
@@ -224,11 +222,9 @@ def _where_tree(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
     return jax.tree_util.tree_map(select, on_true, on_false)
 
 
-# ---------------------------------------------------------------------------------------------
-# Observation and reward normalisation (CleanRL's NormalizeObservation / NormalizeReward,
-# as pure functions: the statistics live in each rpo file's runner state)
-# ---------------------------------------------------------------------------------------------
-
+# === Observation and reward normalisation ====================================================
+# CleanRL's NormalizeObservation / NormalizeReward as pure functions: the statistics live in
+# each rpo file's runner state.
 
 class ObsStats(NamedTuple):
     """Running mean and variance (Welford / Chan's parallel merge) of the observations, or of
@@ -277,9 +273,7 @@ def scale_rewards(stats: ObsStats, discounted: jax.Array, rewards: jax.Array,
     return stats, discounted, rewards / std
 
 
-# ---------------------------------------------------------------------------------------------
-# Evaluation
-# ---------------------------------------------------------------------------------------------
+# === Evaluation ==============================================================================
 
 PolicyFn = Callable[[Any, jax.Array, jax.Array], jax.Array]  # (params, obs, key) -> action
 
@@ -326,10 +320,7 @@ def make_evaluator(env: VecEnv, policy_fn: PolicyFn) -> Callable[[Any, jax.Array
     return jax.jit(evaluate)
 
 
-# ---------------------------------------------------------------------------------------------
-# Run directories and logging
-# ---------------------------------------------------------------------------------------------
-
+# === Run directories and logging =============================================================
 
 def refuse_existing_run_dir(run_dir: str | os.PathLike) -> None:
     """FileExistsError if `run_dir` exists and holds anything."""
@@ -431,10 +422,7 @@ def format_seconds(seconds: float) -> str:
     return f"{hours}h{minutes:02d}m{secs:02d}s" if hours else f"{minutes}m{secs:02d}s"
 
 
-# ---------------------------------------------------------------------------------------------
-# Several hosts
-# ---------------------------------------------------------------------------------------------
-
+# === Several hosts ===========================================================================
 
 def init_distributed() -> None:
     """Join a multi-host run: `jax.distributed.initialize()` (the --distributed flag).
@@ -478,10 +466,7 @@ def fetch(tree: Any) -> Any:
     return multihost_utils.process_allgather(tree, tiled=True)
 
 
-# ---------------------------------------------------------------------------------------------
-# Checkpoints
-# ---------------------------------------------------------------------------------------------
-
+# === Checkpoints =============================================================================
 
 class CheckpointError(Exception):
     """A checkpoint file is missing, damaged or does not match what the caller expects."""
@@ -586,9 +571,8 @@ def load_run_checkpoint(run_dir: Path, like: Any, model: str) -> tuple[Any, dict
     return runner, meta
 
 
-# ---------------------------------------------------------------------------------------------
-# Run harness: the host-side loop every rpo_*.py file hands its Config and make_train to
-# ---------------------------------------------------------------------------------------------
+# === Run harness =============================================================================
+# The host-side loop every rpo_*.py file hands its Config and make_train to.
 #
 # What it needs of an rpo file (the RPO core's flags, not its network):
 # - PRESETS, {name: {flag: value}} (merge_presets), and a frozen Config dataclass whose fields
@@ -922,7 +906,7 @@ def finish_run(trainer: Any, run: RunLog) -> None:
     run.log(f"eval return {first:.2f} at step {history[0]['env_steps']:,} -> {last:.2f} at step "
             f"{history[-1]['env_steps']:,}" + (" (mean over seeds)" if trainer.cfg.num_seeds > 1 else ""))
     if run.writes:
-        plot_runs([str(run.run_dir)], run.run_dir / "learning_curve.png")
+        plot_learning_curve(run.run_dir)
         module = algorithm_module(trainer)
         if hasattr(module, "edge_functions") and run.episode is not None:
             write_edges(module, trainer, seed_slice(run.runner.params),
@@ -985,36 +969,16 @@ def run_main(config_cls: type, make_train: Callable[[Any], Any], description: st
     return 0
 
 
-# ---------------------------------------------------------------------------------------------
-# Plots
-# ---------------------------------------------------------------------------------------------
+# === The learning curve a run draws ==========================================================
+# (analyze.py plot draws several runs side by side with the same pieces)
 
-
-def load_runs(run_dirs: list[str]) -> dict[tuple[str, str], list[list[dict]]]:
-    """{(task, model): [the metrics records of each run]} from run directories; a record
-    without a seed takes its run's."""
-    runs: dict[tuple[str, str], list[list[dict]]] = {}
-    for run_dir in run_dirs:
-        config = read_run_config(Path(run_dir))
-        records = [{"seed": config.get("seed"), **r} for r in read_metrics(run_dir)]
-        runs.setdefault((config.get("task", "?"), config.get("model", "?")), []).append(records)
-    return runs
-
-
-def seed_curves(runs: dict[tuple[str, str], list[list[dict]]]
-                ) -> dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]]:
-    """{(task, model): [(env_steps, eval_return_mean) per run and seed]} from load_runs."""
-    curves: dict[tuple[str, str], list] = {}
-    for key, runs_of_key in runs.items():
-        for run in runs_of_key:
-            by_seed: dict[Any, list[dict]] = {}
-            for record in run:
-                by_seed.setdefault(record["seed"], []).append(record)
-            for records in by_seed.values():
-                steps = np.array([r["env_steps"] for r in records], float)
-                returns = np.array([r["eval_return_mean"] for r in records], float)
-                curves.setdefault(key, []).append((steps, returns))
-    return curves
+def seed_curves(records: list[dict]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(env_steps, eval_return_mean) of every seed in one run's metrics records."""
+    by_seed: dict[Any, list[dict]] = {}
+    for record in records:
+        by_seed.setdefault(record.get("seed"), []).append(record)
+    return [(np.array([r["env_steps"] for r in seed], float),
+             np.array([r["eval_return_mean"] for r in seed], float)) for seed in by_seed.values()]
 
 
 def aggregate(curves: list[tuple[np.ndarray, np.ndarray]]):
@@ -1023,44 +987,6 @@ def aggregate(curves: list[tuple[np.ndarray, np.ndarray]]):
     steps = curves[0][0][:length]
     stacked = np.stack([returns[:length] for _, returns in curves])
     return steps, stacked.mean(0), stacked.min(0), stacked.max(0)
-
-
-def plot_runs(run_dirs: list[str], out: str | os.PathLike) -> None:
-    """One panel per task, one curve per model: the mean over seeds, shaded over the seeds'
-    min-max; a one-seed curve is shaded over its evaluation episodes' min-max instead."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    runs = load_runs(run_dirs)
-    curves = seed_curves(runs)
-    tasks = sorted({task for task, _ in curves}, key=task_order)
-    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
-        models = sorted(model for curve_task, model in curves if curve_task == task)
-        for model in models:
-            seeds = curves[(task, model)]
-            steps, mean, low, high = aggregate(seeds)
-            if len(seeds) == 1:
-                low, high = episode_range(runs[(task, model)][0], len(steps))
-            spread = "seeds" if len(seeds) > 1 else "episodes"
-            line, = ax.plot(steps / 1e6, mean,
-                            label=f"{model}: {len(seeds)} seed{'s' * (len(seeds) > 1)}, "
-                                  f"min-max over {spread}")
-            ax.fill_between(steps / 1e6, low, high, color=line.get_color(), alpha=0.2)
-        title = HUMANOID_TASKS.get(task, task)
-        if len(models) == 1:
-            seeds = len(curves[(task, models[0])])
-            title = f"{models[0]} on {title}, {seeds} seed{'s' * (seeds > 1)}"
-        ax.set_title(title, fontsize=10)
-        ax.set_xlabel("environment steps (millions)")
-        ax.set_ylabel("eval episode return (deterministic policy)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
 
 
 def episode_range(records: list[dict], length: int) -> tuple[np.ndarray, np.ndarray]:
@@ -1072,15 +998,55 @@ def episode_range(records: list[dict], length: int) -> tuple[np.ndarray, np.ndar
     return np.array(low, float), np.array(high, float)
 
 
-def task_order(task: str):
-    order = list(HUMANOID_TASKS)
-    return (order.index(task) if task in order else len(order), task)
+def pyplot():
+    """matplotlib.pyplot on the Agg backend: pictures are files, no display is needed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
-# ---------------------------------------------------------------------------------------------
-# What a trained policy looks like: its first layer's edge functions, a video of an episode
-# ---------------------------------------------------------------------------------------------
+def draw_curve(ax: Any, model: str, curves: list, records: list[dict]) -> None:
+    """One model's curve: the mean over its seeds' curves, shaded over their min-max; one
+    seed's (its records) shaded over its evaluation episodes' min-max instead."""
+    steps, mean, low, high = aggregate(curves)
+    if len(curves) == 1:
+        low, high = episode_range(records, len(steps))
+    label = f"{model}: {seeds_text(len(curves))}, min-max over "
+    line, = ax.plot(steps / 1e6, mean, label=label + ("seeds" if len(curves) > 1 else "episodes"))
+    ax.fill_between(steps / 1e6, low, high, color=line.get_color(), alpha=0.2)
 
+
+def seeds_text(seeds: int) -> str:
+    return f"{seeds} seed{'s' * (seeds > 1)}"
+
+
+def finish_axes(ax: Any, title: str) -> None:
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("environment steps (millions)")
+    ax.set_ylabel("eval episode return (deterministic policy)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+
+
+def plot_learning_curve(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -> None:
+    """RUN_DIR/learning_curve.png (or out): the run's eval return against env steps."""
+    run_dir = Path(run_dir)
+    config = read_run_config(run_dir)
+    records = [{"seed": config.get("seed"), **r} for r in read_metrics(run_dir)]
+    curves, plt = seed_curves(records), pyplot()
+    fig, ax = plt.subplots(figsize=(5, 4))
+    draw_curve(ax, config["model"], curves, records)
+    task = HUMANOID_TASKS.get(config["task"], config["task"])
+    finish_axes(ax, f"{config['model']} on {task}, {seeds_text(len(curves))}")
+    fig.tight_layout()
+    fig.savefig(out or run_dir / "learning_curve.png", dpi=120)
+    plt.close(fig)
+
+
+# === The edges picture a KAN run draws: its actor's first-layer edge functions ===============
 
 def algorithm_module(trainer: Any):
     """The rpo_*.py module that built `trainer` (its Config's module)."""
@@ -1121,11 +1087,7 @@ def plot_edges(curves: dict, out: str | os.PathLike, title: str, top: int = 16) 
     """The `top` most important edges, each its phi over the observed inputs with their
     histogram beneath and the knots marked (dashed: where learnable knots started), and
     the importance of every (observation, hidden unit) edge as a heat map."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     importance = curves["importance"]
     order = np.argsort(importance, axis=None)[::-1][:top]
     cols = min(4, len(order))

@@ -18,6 +18,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+import analyze  # noqa: E402
 import common  # noqa: E402
 
 TASKS = ("PointMass", "CartpoleSwingup", "WalkerWalk")
@@ -28,7 +29,7 @@ REFERENCE = {"paper": ROOT / "results/cpu", "brax": ROOT / "results/cpu-brax",
 
 def seed_curves_of(run_dirs: list[str]) -> list[tuple[np.ndarray, np.ndarray]]:
     """(env_steps, eval returns) of every seed of these runs, all of one model and task."""
-    return next(iter(common.seed_curves(common.load_runs(run_dirs)).values()))
+    return next(iter(analyze.cell_curves(analyze.load_runs(run_dirs)).values()))
 
 
 def cell(run_dir: Path) -> str:

@@ -243,7 +243,7 @@ def test_plot_command_writes_a_png_from_two_fake_runs(tmp_path):
                             capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
-    curves = common.seed_curves(common.load_runs([str(tmp_path / n) for n in "abc"]))
+    curves = analyze.cell_curves(analyze.load_runs([str(tmp_path / n) for n in "abc"]))
     steps, mean, low, high = common.aggregate(curves[("walk", "TruKAN-Fixed")])
     np.testing.assert_allclose(mean, 2.5 + 10.0 * np.arange(1, 6))
     np.testing.assert_allclose(high - low, 5.0)
@@ -258,7 +258,7 @@ def test_a_one_seed_curve_is_shaded_over_its_evaluation_episodes(tmp_path):
     low, high = common.episode_range(common.read_metrics(tmp_path / "a"), 5)
     np.testing.assert_allclose(low, 10.0 * np.arange(1, 6) - 3)
     np.testing.assert_allclose(high, 10.0 * np.arange(1, 6) + 4)
-    common.plot_runs([str(tmp_path / "a")], tmp_path / "one.png")
+    common.plot_learning_curve(tmp_path / "a", tmp_path / "one.png")
     assert (tmp_path / "one.png").stat().st_size > 10_000 and metrics.exists()
 
 
