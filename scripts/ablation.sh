@@ -44,6 +44,7 @@ declare -A FLAGS=(
   [tuned-rewards]="--preset tuned --normalize-rewards --reward-scale 1 --clip-value"
   [tuned+zeta]="--preset tuned --zeta 0.1"  # RPO's perturbation at the walk task's zeta
   [tuned+zeta+rollout]="--preset tuned --zeta 0.1 --perturb rollout"  # and Algorithm 1's placement
+  [tuned+zeta+rollout+floor]="--preset tuned --zeta 0.1 --perturb rollout --min-std 0.1"  # std >= zeta
 )
 declare -A FILE=([mlp]=rpo_mlp.py [trukan-fixed]=rpo_trukan.py [kan]=rpo_kan.py
                  [sinekan]=rpo_sinekan.py [trukan-learnable]="rpo_trukan.py --learnable-knots")
