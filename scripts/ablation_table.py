@@ -22,7 +22,8 @@ import analyze  # noqa: E402
 import common  # noqa: E402
 
 TASKS = ("PointMass", "CartpoleSwingup", "WalkerWalk")
-MODELS = {"mlp": "MLP", "trukan-fixed": "TruKAN-Fixed"}
+MODELS = {"mlp": "MLP", "trukan-fixed": "TruKAN-Fixed", "trukan-learnable": "TruKAN-Learnable",
+          "kan": "KAN", "sinekan": "SineKAN"}
 REFERENCE = {"paper": ROOT / "results/cpu", "brax": ROOT / "results/cpu-brax",
              "tuned": ROOT / "results/cpu-tuned"}
 
