@@ -32,12 +32,11 @@ PAPER_MODELS = ("TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN")
 
 
 def load_runs(run_dirs: list[str]) -> dict[tuple[str, str], list[list[dict]]]:
-    """{(task, model): [the metrics records of each run]} from run directories; a record
-    without a seed takes its run's."""
+    """{(task, model): [the metrics records of each run]} from run directories
+    (common.run_records)."""
     runs: dict[tuple[str, str], list[list[dict]]] = {}
     for run_dir in run_dirs:
-        config = common.read_run_config(Path(run_dir))
-        records = [{"seed": config.get("seed"), **r} for r in common.read_metrics(run_dir)]
+        config, records = common.run_records(run_dir)
         runs.setdefault((config.get("task", "?"), config.get("model", "?")), []).append(records)
     return runs
 
@@ -65,9 +64,9 @@ def plot_runs(run_dirs: list[str], out: str) -> None:
         models = sorted(model for curve_task, model in curves if curve_task == task)
         for model in models:
             common.draw_curve(ax, model, curves[(task, model)], runs[(task, model)][0])
-        title = common.HUMANOID_TASKS.get(task, task)
+        title = common.panel_title(task)
         if len(models) == 1:
-            title = f"{models[0]} on {title}, {common.seeds_text(len(curves[(task, models[0])]))}"
+            title = common.panel_title(task, models[0], len(curves[(task, models[0])]))
         common.finish_axes(ax, title)
     fig.tight_layout()
     fig.savefig(out, dpi=120)

@@ -972,6 +972,13 @@ def run_main(config_cls: type, make_train: Callable[[Any], Any], description: st
 # === The learning curve a run draws ==========================================================
 # (analyze.py plot draws several runs side by side with the same pieces)
 
+def run_records(run_dir: str | os.PathLike) -> tuple[dict, list[dict]]:
+    """(config.json, metrics records) of a run directory; a record without a seed takes its
+    run's."""
+    config = read_run_config(Path(run_dir))
+    return config, [{"seed": config.get("seed"), **r} for r in read_metrics(run_dir)]
+
+
 def seed_curves(records: list[dict]) -> list[tuple[np.ndarray, np.ndarray]]:
     """(env_steps, eval_return_mean) of every seed in one run's metrics records."""
     by_seed: dict[Any, list[dict]] = {}
@@ -1019,6 +1026,12 @@ def draw_curve(ax: Any, model: str, curves: list, records: list[dict]) -> None:
     ax.fill_between(steps / 1e6, low, high, color=line.get_color(), alpha=0.2)
 
 
+def panel_title(task: str, model: str | None = None, seeds: int = 1) -> str:
+    """The task's env name; with one model, "MODEL on TASK, N seeds"."""
+    name = HUMANOID_TASKS.get(task, task)
+    return name if model is None else f"{model} on {name}, {seeds_text(seeds)}"
+
+
 def seeds_text(seeds: int) -> str:
     return f"{seeds} seed{'s' * (seeds > 1)}"
 
@@ -1033,16 +1046,13 @@ def finish_axes(ax: Any, title: str) -> None:
 
 def plot_learning_curve(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -> None:
     """RUN_DIR/learning_curve.png (or out): the run's eval return against env steps."""
-    run_dir = Path(run_dir)
-    config = read_run_config(run_dir)
-    records = [{"seed": config.get("seed"), **r} for r in read_metrics(run_dir)]
+    config, records = run_records(run_dir)
     curves, plt = seed_curves(records), pyplot()
     fig, ax = plt.subplots(figsize=(5, 4))
     draw_curve(ax, config["model"], curves, records)
-    task = HUMANOID_TASKS.get(config["task"], config["task"])
-    finish_axes(ax, f"{config['model']} on {task}, {seeds_text(len(curves))}")
+    finish_axes(ax, panel_title(config["task"], config["model"], len(curves)))
     fig.tight_layout()
-    fig.savefig(out or run_dir / "learning_curve.png", dpi=120)
+    fig.savefig(out or Path(run_dir) / "learning_curve.png", dpi=120)
     plt.close(fig)
 
 
