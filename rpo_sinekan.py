@@ -94,6 +94,8 @@ class Config:
                          "for all models (the SineKAN code's default is 8)")
     layer_norm: bool = _flag(False, "LayerNorm before every SineKAN layer (off as in the "
                                     "SineKAN code and the paper's baseline)")
+    head_scale: float = _flag(1.0, "the actor's output layer times this at init: 1 as the SineKAN "
+                                   "code (large constant first actions); 0.01 near 0 (docs/tuning.md)")
 
     def resolved(self) -> "Config":
         """Fill the per-task defaults that were left unset."""
@@ -137,6 +139,8 @@ def param_lr_scale(name: str, cfg: Config) -> float:
 def validate_network(cfg: Config) -> None:
     if cfg.grid < 1:
         raise ValueError(f"--grid must be >= 1, got {cfg.grid}")
+    if cfg.head_scale <= 0:
+        raise ValueError(f"--head-scale must be positive, got {cfg.head_scale}")
 
 
 def sine_phases(fan_in: int, grid: int) -> jax.Array:
@@ -200,10 +204,11 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
     return (x - mean) * jax.lax.rsqrt(var + 1e-5) * scale + bias
 
 
-def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, first: bool) -> dict:
+def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, first: bool,
+               scale: float = 1.0) -> dict:
     """As the SineKAN code: frequencies g (first layer) or g / (G+1); amplitudes one draw per
     edge, N(0, 0.4^2) in the first layer and U(-1, 1) after, divided by g and by fan_out;
-    bias 1 / fan_out."""
+    bias 1 / fan_out. Amplitudes and bias times scale (--head-scale)."""
     g = jnp.arange(1, cfg.grid + 1, dtype=jnp.float32)
     if first:
         draw = 0.4 * jax.random.normal(key, (fan_in, fan_out, 1))
@@ -211,8 +216,8 @@ def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, first: bo
         draw = jax.random.uniform(key, (fan_in, fan_out, 1), minval=-1.0, maxval=1.0)
     layer = {
         "freq": g if first else g / (cfg.grid + 1),
-        "amplitude": draw / g / fan_out,
-        "bias": jnp.full(fan_out, 1.0 / fan_out),
+        "amplitude": draw / g / fan_out * scale,
+        "bias": jnp.full(fan_out, scale / fan_out),
     }
     if cfg.layer_norm:
         layer["ln_scale"] = jnp.ones(fan_in)
@@ -243,8 +248,9 @@ def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
 
 def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
     sizes = [in_size, hidden, hidden, out_size]
+    scales = [1.0, 1.0, cfg.head_scale if out_size > 1 else 1.0]  # the actor: several outputs
     keys = jax.random.split(key, 3)
-    return {f"layer{i}": init_layer(keys[i], sizes[i], sizes[i + 1], cfg, first=i == 0)
+    return {f"layer{i}": init_layer(keys[i], sizes[i], sizes[i + 1], cfg, i == 0, scales[i])
             for i in range(3)}
 
 

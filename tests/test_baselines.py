@@ -120,6 +120,23 @@ def test_sinekan_gradients_match_a_jnp_sin_layer():
     chex.assert_trees_all_close(got, loss(plain)(layer, x), rtol=1e-5, atol=1e-6)
 
 
+def test_sinekan_head_scale_scales_the_actors_output_layer_only():
+    scaled = dataclasses.replace(SINE_CFG, head_scale=0.01)
+    key, x = jax.random.PRNGKey(4), jax.random.normal(jax.random.PRNGKey(5), (64, 4))
+    code, small = (rpo_sinekan.init_network(key, 4, 4, 85, cfg) for cfg in (SINE_CFG, scaled))
+    np.testing.assert_allclose(code["layer2"]["bias"], 1 / 4)  # the SineKAN code's init
+    for name, leaf in small["layer2"].items():
+        np.testing.assert_allclose(leaf, code["layer2"][name] * (0.01 if name != "freq" else 1))
+    chex.assert_trees_all_equal({k: small[k] for k in ("layer0", "layer1")},
+                                {k: code[k] for k in ("layer0", "layer1")})
+    chex.assert_trees_all_equal(*(rpo_sinekan.init_network(key, 4, 1, 85, cfg)
+                                  for cfg in (SINE_CFG, scaled)))  # the critic keeps its init
+    mean = rpo_sinekan.policy_mean_std(small, x, scaled)[0]
+    assert float(jnp.abs(mean).max()) < 0.05  # near 0, as the MLP's first actions
+    with pytest.raises(ValueError, match="head-scale"):
+        rpo_sinekan.validate_network(dataclasses.replace(SINE_CFG, head_scale=0.0))
+
+
 def test_baselines_default_to_the_papers_grid_5_without_layer_norm():
     for cfg in (KAN_CFG, SINE_CFG):
         assert cfg.grid == 5 and not cfg.layer_norm
@@ -152,7 +169,7 @@ def test_rpo_core_source_is_identical_to_rpo_trukan(module):
 def _shared_flags(module):
     network_flags = {"order", "num_knots", "knot_low", "knot_high", "learnable_knots", "knots",
                      "slow_lr_scale", "layer_norm", "norm", "grid", "grid_low",
-                     "grid_high", "activation"}
+                     "grid_high", "activation", "head_scale"}
     return {f.name: f.default for f in dataclasses.fields(module.Config)
             if f.name not in network_flags}
 
