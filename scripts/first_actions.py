@@ -1,0 +1,76 @@
+"""What each model's actor does before any training (docs/tuning.md, SineKAN's first actions).
+
+    python scripts/first_actions.py [TASK ...]      (default: PointMass CartpoleSwingup)
+
+For each model at `--preset tuned` (SineKAN also with the SineKAN code's init, --head-scale
+1), three seeds initialised as a 3-seed run initialises them: each seed's mean action on
+the first observations of 64 envs (averaged over the envs), and how much the mean action and
+the actor's last hidden layer vary over 1,024 standard-normal inputs, the scale of
+normalised observations (std over the inputs, averaged over the units and seeds): how much
+the untrained network sees of its input.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import common  # noqa: E402
+import rpo_kan  # noqa: E402
+import rpo_mlp  # noqa: E402
+import rpo_sinekan  # noqa: E402
+import rpo_trukan  # noqa: E402
+
+MODELS = ((rpo_sinekan, ["--head-scale", "1"]), (rpo_sinekan, []), (rpo_kan, []),
+          (rpo_trukan, []), (rpo_mlp, []))
+
+
+def last_hidden(module, actor: dict, x: jax.Array, cfg) -> jax.Array:
+    """The actor's second hidden layer (the output layer's input) for inputs x."""
+    for i in range(2):
+        layer = actor[f"layer{i}"]
+        if module is rpo_mlp:
+            activation = jnp.tanh if cfg.activation == "tanh" else jax.nn.silu
+            x = activation(x @ layer["weight"] + layer["bias"])
+        else:
+            x = module.apply_layer(layer, x, cfg)
+    return x
+
+
+def describe(module, flags: list[str], task: str) -> str:
+    argv = ["--task", task, "--preset", "tuned", "--num-seeds", "3", "--num-envs", "64",
+            "--num-eval-envs", "2", *flags]
+    cfg = common.parse_args(module.Config, argv, "", module.PRESETS)[0]
+    trainer = module.make_train(cfg)
+    runner = jax.device_get(common.init_runners(trainer))
+    means, mean_spread, hidden_spread = [], [], []
+    for seed in range(cfg.num_seeds):
+        actor, stats = (common.seed_slice(tree, seed) for tree in (runner.params["actor"], runner.obs_stats))
+        obs = common.normalize_obs(stats, runner.obs[seed])
+        means.append(np.asarray(module.policy_mean_std(actor, obs, trainer.cfg)[0]).mean(0))
+        x = jax.random.normal(jax.random.PRNGKey(seed), (1024, obs.shape[-1]))
+        mean = np.asarray(module.policy_mean_std(actor, x, trainer.cfg)[0])
+        mean_spread.append(mean.std(0).mean())
+        hidden_spread.append(float(last_hidden(module, actor, x, trainer.cfg).std(0).mean()))
+    head = f", --head-scale {trainer.cfg.head_scale:g}" if module is rpo_sinekan else ""
+    first = "; ".join(" ".join(f"{a:+.2f}" for a in m) for m in means)
+    return (f"| {task} | {trainer.model}{head} | {first} | {np.mean(mean_spread):.4f} | "
+            f"{np.mean(hidden_spread):.5f} |")
+
+
+def main(tasks: list[str]) -> int:
+    print("| task | model | first mean action, seeds 0; 1; 2 | its spread over the obs | "
+          "last hidden layer's spread |\n| --- | --- | --- | --- | --- |")
+    for task in tasks:
+        for module, flags in MODELS:
+            print(describe(module, flags, task), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:] or ["PointMass", "CartpoleSwingup"]))
