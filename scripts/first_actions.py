@@ -50,7 +50,8 @@ def describe(module, flags: list[str], task: str) -> str:
     runner = jax.device_get(common.init_runners(trainer))
     means, mean_spread, hidden_spread = [], [], []
     for seed in range(cfg.num_seeds):
-        actor, stats = (common.seed_slice(tree, seed) for tree in (runner.params["actor"], runner.obs_stats))
+        actor = common.seed_slice(runner.params["actor"], seed)
+        stats = common.seed_slice(runner.obs_stats, seed)
         obs = common.normalize_obs(stats, runner.obs[seed])
         means.append(np.asarray(module.policy_mean_std(actor, obs, trainer.cfg)[0]).mean(0))
         x = jax.random.normal(jax.random.PRNGKey(seed), (1024, obs.shape[-1]))
