@@ -31,14 +31,14 @@ MODELS = ((rpo_sinekan, ["--head-scale", "1"]), (rpo_sinekan, []), (rpo_kan, [])
 
 
 def last_hidden(module, actor: dict, x: jax.Array, cfg) -> jax.Array:
-    """The actor's second hidden layer (the output layer's input) for inputs x."""
+    """The actor's second hidden layer (the output layer's input) for inputs x: the MLP's own
+    forward pass with an identity output layer, or the KAN files' first two apply_layer."""
+    if module is rpo_mlp:
+        width = actor["layer2"]["weight"].shape[0]
+        identity = {"weight": jnp.eye(width), "bias": jnp.zeros(width)}
+        return rpo_mlp.apply_network({**actor, "layer2": identity}, x, cfg)
     for i in range(2):
-        layer = actor[f"layer{i}"]
-        if module is rpo_mlp:
-            activation = jnp.tanh if cfg.activation == "tanh" else jax.nn.silu
-            x = activation(x @ layer["weight"] + layer["bias"])
-        else:
-            x = module.apply_layer(layer, x, cfg)
+        x = module.apply_layer(actor[f"layer{i}"], x, cfg)
     return x
 
 
