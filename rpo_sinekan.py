@@ -96,6 +96,9 @@ class Config:
                                     "SineKAN code and the paper's baseline)")
     head_scale: float = _flag(1.0, "the actor's output layer times this at init: 1 as the SineKAN "
                                    "code (large constant first actions); 0.01 near 0 (docs/tuning.md)")
+    amplitude_init: str = _flag("fan-out", "amplitudes / g / fan_out as the SineKAN code (hidden "
+                                "layers nearly blind to the input), or / g / sqrt(fan_in), an MLP's "
+                                "input sensitivity (docs/tuning.md)", choices=("fan-out", "fan-in"))
 
     def resolved(self) -> "Config":
         """Fill the per-task defaults that were left unset."""
@@ -207,16 +210,18 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
 def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, first: bool,
                scale: float = 1.0) -> dict:
     """As the SineKAN code: frequencies g (first layer) or g / (G+1); amplitudes one draw per
-    edge, N(0, 0.4^2) in the first layer and U(-1, 1) after, divided by g and by fan_out;
-    bias 1 / fan_out. Amplitudes and bias times scale (--head-scale)."""
+    edge, N(0, 0.4^2) in the first layer and U(-1, 1) after, divided by g and by fan_out
+    (--amplitude-init fan-in: by sqrt(fan_in)); bias 1 / fan_out. Amplitudes and bias times
+    scale (--head-scale)."""
     g = jnp.arange(1, cfg.grid + 1, dtype=jnp.float32)
     if first:
         draw = 0.4 * jax.random.normal(key, (fan_in, fan_out, 1))
     else:
         draw = jax.random.uniform(key, (fan_in, fan_out, 1), minval=-1.0, maxval=1.0)
+    norm = fan_out if cfg.amplitude_init == "fan-out" else fan_in ** 0.5
     layer = {
         "freq": g if first else g / (cfg.grid + 1),
-        "amplitude": draw / g / fan_out * scale,
+        "amplitude": draw / g / norm * scale,
         "bias": jnp.full(fan_out, scale / fan_out),
     }
     if cfg.layer_norm:

@@ -137,6 +137,26 @@ def test_sinekan_head_scale_scales_the_actors_output_layer_only():
         rpo_sinekan.validate_network(dataclasses.replace(SINE_CFG, head_scale=0.0))
 
 
+def test_sinekan_fan_in_amplitude_init_lets_the_hidden_layers_see_the_input():
+    """The SineKAN code's amplitudes (/ fan_out) leave the second hidden layer almost constant
+    over standard-normal inputs; / sqrt(fan_in) gives it an MLP's spread (docs/tuning.md)."""
+    key, x = jax.random.PRNGKey(4), jax.random.normal(jax.random.PRNGKey(5), (1024, 4))
+    fan_in = dataclasses.replace(SINE_CFG, amplitude_init="fan-in")
+
+    def hidden_spread(cfg):
+        params, h = rpo_sinekan.init_network(key, 4, 2, 85, cfg), x
+        for i in range(2):
+            h = rpo_sinekan.apply_layer(params[f"layer{i}"], h, cfg)
+        return float(h.std(0).mean())
+
+    assert hidden_spread(SINE_CFG) < 1e-3 and 0.02 < hidden_spread(fan_in) < 0.2
+    code, scaled = (rpo_sinekan.init_network(key, 4, 2, 85, cfg) for cfg in (SINE_CFG, fan_in))
+    for i, (fan_in_i, fan_out_i) in enumerate([(4, 85), (85, 85), (85, 2)]):
+        np.testing.assert_allclose(scaled[f"layer{i}"]["amplitude"], code[f"layer{i}"][
+            "amplitude"] * fan_out_i / fan_in_i ** 0.5, rtol=1e-6)
+        chex.assert_trees_all_equal(scaled[f"layer{i}"]["bias"], code[f"layer{i}"]["bias"])
+
+
 def test_baselines_default_to_the_papers_grid_5_without_layer_norm():
     for cfg in (KAN_CFG, SINE_CFG):
         assert cfg.grid == 5 and not cfg.layer_norm
@@ -169,7 +189,7 @@ def test_rpo_core_source_is_identical_to_rpo_trukan(module):
 def _shared_flags(module):
     network_flags = {"order", "num_knots", "knot_low", "knot_high", "learnable_knots", "knots",
                      "slow_lr_scale", "layer_norm", "norm", "grid", "grid_low",
-                     "grid_high", "activation", "head_scale"}
+                     "grid_high", "activation", "head_scale", "amplitude_init"}
     return {f.name: f.default for f in dataclasses.fields(module.Config)
             if f.name not in network_flags}
 
