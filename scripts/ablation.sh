@@ -47,6 +47,7 @@ declare -A FLAGS=(
   [tuned-ent-head]="--preset tuned --ent-coef 0.002 --head-scale 1"  # SineKAN only
   [tuned+batch]="--preset tuned --unroll-length 480 --num-minibatches 32"  # Brax's data per update
   [tuned+fan-in]="--preset tuned --amplitude-init fan-in"  # SineKAN only: hidden layers see the input
+  [tuned-ent+fan-in]="--preset tuned --ent-coef 0.002 --amplitude-init fan-in"  # SineKAN only
   [tuned-rewards]="--preset tuned --normalize-rewards --reward-scale 1 --clip-value"
   [tuned+zeta]="--preset tuned --zeta 0.1"  # RPO's perturbation at the walk task's zeta
   [tuned+zeta+rollout]="--preset tuned --zeta 0.1 --perturb rollout"  # and Algorithm 1's placement
