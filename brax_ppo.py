@@ -95,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="training envs (default Playground's 2048); batch_size scales with them")
     parser.add_argument("--num-eval-envs", type=int, default=128,
                         help="evaluation episodes per eval (Brax's default 128)")
+    parser.add_argument("--deterministic-eval", action="store_true",
+                        help="evaluate the mean action, as the rpo_*.py files do (Brax's and "
+                             "Playground's default samples the policy)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--run-dir", default=None, help="default runs/brax_ppo-<task>-s<seed>-<time>")
     args = parser.parse_args(argv)
@@ -104,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
             config = scale_envs(config, args.num_envs)
         config.num_timesteps = args.total_steps
         config.num_eval_envs = args.num_eval_envs
+        config.deterministic_eval = args.deterministic_eval
         config.num_evals = args.total_steps // eval_interval(config, args.total_steps,
                                                              args.eval_every) + 1
         run_dir = common.create_run_dir(

@@ -56,3 +56,19 @@ def test_brax_ppo_budget_must_be_whole_eval_intervals_so_it_does_not_overshoot()
     with pytest.raises(ValueError, match=r"not a whole number .* \(e\.g\. 1,228,800, or a small"):
         brax_ppo.eval_interval(config, 1_000_000, 614_400)
     assert brax_ppo.training_sps({"training/sps": 5000.0}, config) == 500.0
+
+
+def test_brax_ppo_deterministic_eval_reaches_brax_and_config_json(tmp_path, monkeypatch):
+    """--deterministic-eval hands Brax's own deterministic_eval to ppo.train (the default,
+    Playground's, samples the policy) and config.json records it; training is stubbed."""
+    import brax_ppo
+
+    seen = []
+    monkeypatch.setattr(brax_ppo, "run", lambda task, config, log, seed: seen.append(config))
+    monkeypatch.setattr(brax_ppo.common, "plot_learning_curve", lambda run_dir: None)
+    for flags, name in (([], "sampled"), (["--deterministic-eval"], "mean")):
+        run_dir = tmp_path / name
+        assert brax_ppo.main(["--task", "PointMass", "--num-envs", "64", "--total-steps", "307200",
+                              "--eval-every", "307200", "--run-dir", str(run_dir), *flags]) == 0
+        assert json.loads((run_dir / "config.json").read_text())["deterministic_eval"] == bool(flags)
+    assert [config.deterministic_eval for config in seen] == [False, True]
