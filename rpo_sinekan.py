@@ -36,8 +36,10 @@ BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate":
         "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
         "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
 CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": BRAX}  # the same in every rpo file
-# What a preset sets in this file's network: tuned starts the actor's mean actions near 0.
-PRESETS = common.merge_presets(CORE_PRESETS, {"tuned": {"head_scale": 0.01}})
+# What a preset sets in this file's network: tuned starts the actor's mean actions near 0 and
+# lets its hidden layers see the input (docs/tuning.md).
+PRESETS = common.merge_presets(CORE_PRESETS, {"tuned": {"head_scale": 0.01,
+                                                        "amplitude_init": "fan-in"}})
 
 
 _flag = common.flag  # a field with its --help text
