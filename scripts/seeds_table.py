@@ -29,8 +29,11 @@ ROWS = {
     "MLP, tanh, `--max-std 1.38`": ([f"{SEEDS}/mlp-brax+maxstd1.38-s0"], None),
     "MLP, tanh, `--ent-coef 0.003`": (None, [f"{SEEDS}/mlp-brax+ent0.003-s3"]),
     "MLP, tanh, `--ent-coef 0.001`": (None, [f"{SEEDS}/mlp-brax+ent0.001-s3"]),
+    "MLP, `--preset brax --ent-coef 0.002` (= `tuned-ent`)": (
+        ["results/ablation/brax-ent/mlp-PointMass"], [f"{SEEDS}/mlp-brax+ent0.002-s3"]),
     "TruKAN-Fixed, `--preset tuned`": (["results/cpu-tuned/trukan-fixed-PointMass"],
                                        [f"{SEEDS}/trukan-fixed-tuned-s3"]),
+    "KAN, `--preset tuned`": (["results/cpu-tuned/kan-PointMass"], [f"{SEEDS}/kan-tuned-s3"]),
 }
 
 
