@@ -33,7 +33,14 @@ ROWS = {
         ["results/ablation/brax-ent/mlp-PointMass"], [f"{SEEDS}/mlp-brax+ent0.002-s3"]),
     "TruKAN-Fixed, `--preset tuned`": (["results/cpu-tuned/trukan-fixed-PointMass"],
                                        [f"{SEEDS}/trukan-fixed-tuned-s3"]),
+    "TruKAN-Learnable, `--preset tuned`": (["results/cpu-tuned/trukan-learnable-PointMass"],
+                                           [f"{SEEDS}/trukan-learnable-tuned-s3"]),
+    "TruKAN-Learnable, `--preset tuned --ent-coef 0.002`": (
+        ["results/ablation/tuned-ent/trukan-learnable-PointMass"],
+        [f"{SEEDS}/trukan-learnable-tuned-ent-s3"]),
     "KAN, `--preset tuned`": (["results/cpu-tuned/kan-PointMass"], [f"{SEEDS}/kan-tuned-s3"]),
+    "KAN, `--preset tuned --ent-coef 0.002`": (["results/ablation/tuned-ent/kan-PointMass"],
+                                               [f"{SEEDS}/kan-tuned-ent-s3"]),
 }
 
 
