@@ -47,7 +47,6 @@ declare -A FLAGS=(
   [tuned-ent-head]="--preset tuned --ent-coef 0.002 --head-scale 1 --amplitude-init fan-out"
   [tuned-fan-out]="--preset tuned --amplitude-init fan-out"  # SineKAN only: the code's amplitudes
   [tuned-ent-fan-out]="--preset tuned --ent-coef 0.002 --amplitude-init fan-out"  # SineKAN only
-  [tuned+batch]="--preset tuned --unroll-length 480 --num-minibatches 32"  # Brax's data per update
   [tuned-rewards]="--preset tuned --normalize-rewards --reward-scale 1 --clip-value"
   [tuned+zeta]="--preset tuned --zeta 0.1"  # RPO's perturbation at the walk task's zeta
   [tuned+zeta+rollout]="--preset tuned --zeta 0.1 --perturb rollout"  # and Algorithm 1's placement

@@ -27,8 +27,8 @@ import rpo_sinekan  # noqa: E402
 import rpo_trukan  # noqa: E402
 
 FAN_OUT = ["--amplitude-init", "fan-out"]  # the SineKAN code's amplitudes
-MODELS = ((rpo_sinekan, ["--head-scale", "1", *FAN_OUT]), (rpo_sinekan, FAN_OUT), (rpo_sinekan, []),
-          (rpo_kan, []), (rpo_trukan, []), (rpo_mlp, []))
+MODELS = ((rpo_sinekan, ["--head-scale", "1", *FAN_OUT]), (rpo_sinekan, FAN_OUT),
+          (rpo_sinekan, []), (rpo_kan, []), (rpo_trukan, []), (rpo_mlp, []))
 
 
 def last_hidden(module, actor: dict, x: jax.Array, cfg) -> jax.Array:
