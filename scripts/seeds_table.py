@@ -33,6 +33,8 @@ ROWS = {
         ["results/ablation/brax-ent/mlp-PointMass"], [f"{SEEDS}/mlp-brax+ent0.002-s3"]),
     "TruKAN-Fixed, `--preset tuned`": (["results/cpu-tuned/trukan-fixed-PointMass"],
                                        [f"{SEEDS}/trukan-fixed-tuned-s3"]),
+    "TruKAN-Fixed, `--preset tuned --ent-coef 0.002`": (
+        ["results/ablation/tuned-ent/trukan-fixed-PointMass"], [f"{SEEDS}/trukan-fixed-tuned-ent-s3"]),
     "TruKAN-Learnable, `--preset tuned`": (["results/cpu-tuned/trukan-learnable-PointMass"],
                                            [f"{SEEDS}/trukan-learnable-tuned-s3"]),
     "TruKAN-Learnable, `--preset tuned --ent-coef 0.002`": (
@@ -41,6 +43,8 @@ ROWS = {
     "KAN, `--preset tuned`": (["results/cpu-tuned/kan-PointMass"], [f"{SEEDS}/kan-tuned-s3"]),
     "KAN, `--preset tuned --ent-coef 0.002`": (["results/ablation/tuned-ent/kan-PointMass"],
                                                [f"{SEEDS}/kan-tuned-ent-s3"]),
+    "SineKAN, `--preset tuned`": (["results/cpu-tuned/sinekan-PointMass"],
+                                  [f"{SEEDS}/sinekan-tuned-s3"]),
 }
 
 
