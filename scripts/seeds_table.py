@@ -45,6 +45,8 @@ ROWS = {
                                                [f"{SEEDS}/kan-tuned-ent-s3"]),
     "SineKAN, `--preset tuned`": (["results/cpu-tuned/sinekan-PointMass"],
                                   [f"{SEEDS}/sinekan-tuned-s3"]),
+    "SineKAN, `--preset tuned --amplitude-init fan-out`": (
+        ["results/ablation/tuned-fan-out/sinekan-PointMass"], [f"{SEEDS}/sinekan-tuned-fan-out-s3"]),
 }
 
 
