@@ -36,8 +36,7 @@ BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate":
         "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
         "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
 CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": BRAX}  # the same in every rpo file
-# What a preset sets in this file's network: tuned starts the actor's mean actions near 0 and
-# lets its hidden layers see the input (docs/tuning.md).
+# tuned's network part: first actions near 0, hidden layers that see the input (docs/tuning.md)
 PRESETS = common.merge_presets(CORE_PRESETS, {"tuned": {"head_scale": 0.01,
                                                         "amplitude_init": "fan-in"}})
 
@@ -99,8 +98,9 @@ class Config:
     head_scale: float = _flag(1.0, "the actor's output layer times this at init: 1 as the SineKAN "
                                    "code (large constant first actions); 0.01 near 0 (docs/tuning.md)")
     amplitude_init: str = _flag("fan-out", "amplitudes / g / fan_out as the SineKAN code (hidden "
-                                "layers nearly blind to the input), or / g / sqrt(fan_in), an MLP's "
-                                "input sensitivity (docs/tuning.md)", choices=("fan-out", "fan-in"))
+                                "layers nearly blind to the input), or / g / sqrt(fan_in), an "
+                                "MLP's input sensitivity (docs/tuning.md)",
+                                choices=("fan-out", "fan-in"))
 
     def resolved(self) -> "Config":
         """Fill the per-task defaults that were left unset."""
@@ -212,23 +212,16 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
 def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, first: bool,
                scale: float = 1.0) -> dict:
     """As the SineKAN code: frequencies g (first layer) or g / (G+1); amplitudes one draw per
-    edge, N(0, 0.4^2) in the first layer and U(-1, 1) after, divided by g and by fan_out
-    (--amplitude-init fan-in: by sqrt(fan_in)); bias 1 / fan_out. Amplitudes and bias times
-    scale (--head-scale)."""
-    g = jnp.arange(1, cfg.grid + 1, dtype=jnp.float32)
-    if first:
-        draw = 0.4 * jax.random.normal(key, (fan_in, fan_out, 1))
-    else:
-        draw = jax.random.uniform(key, (fan_in, fan_out, 1), minval=-1.0, maxval=1.0)
+    edge, N(0, 0.4^2) in the first layer and U(-1, 1) after, / g / fan_out (--amplitude-init
+    fan-in: / g / sqrt(fan_in)); bias 1 / fan_out; both times scale (--head-scale)."""
+    g, shape = jnp.arange(1, cfg.grid + 1, dtype=jnp.float32), (fan_in, fan_out, 1)
+    draw = (0.4 * jax.random.normal(key, shape) if first
+            else jax.random.uniform(key, shape, minval=-1.0, maxval=1.0))
     norm = fan_out if cfg.amplitude_init == "fan-out" else fan_in ** 0.5
-    layer = {
-        "freq": g if first else g / (cfg.grid + 1),
-        "amplitude": draw / g / norm * scale,
-        "bias": jnp.full(fan_out, scale / fan_out),
-    }
+    layer = {"freq": g if first else g / (cfg.grid + 1), "amplitude": draw / g / norm * scale,
+             "bias": jnp.full(fan_out, scale / fan_out)}
     if cfg.layer_norm:
-        layer["ln_scale"] = jnp.ones(fan_in)
-        layer["ln_bias"] = jnp.zeros(fan_in)
+        layer |= {"ln_scale": jnp.ones(fan_in), "ln_bias": jnp.zeros(fan_in)}
     return layer
 
 

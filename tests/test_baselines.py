@@ -142,15 +142,15 @@ def test_sinekan_fan_in_amplitude_init_lets_the_hidden_layers_see_the_input():
     over standard-normal inputs; / sqrt(fan_in) gives it an MLP's spread (docs/tuning.md)."""
     key, x = jax.random.PRNGKey(4), jax.random.normal(jax.random.PRNGKey(5), (1024, 4))
     fan_in = dataclasses.replace(SINE_CFG, amplitude_init="fan-in")
+    code, scaled = (rpo_sinekan.init_network(key, 4, 2, 85, cfg) for cfg in (SINE_CFG, fan_in))
 
-    def hidden_spread(cfg):
-        params, h = rpo_sinekan.init_network(key, 4, 2, 85, cfg), x
+    def hidden_spread(params, cfg):
+        h = x
         for i in range(2):
             h = rpo_sinekan.apply_layer(params[f"layer{i}"], h, cfg)
         return float(h.std(0).mean())
 
-    assert hidden_spread(SINE_CFG) < 1e-3 and 0.02 < hidden_spread(fan_in) < 0.2
-    code, scaled = (rpo_sinekan.init_network(key, 4, 2, 85, cfg) for cfg in (SINE_CFG, fan_in))
+    assert hidden_spread(code, SINE_CFG) < 1e-3 and 0.02 < hidden_spread(scaled, fan_in) < 0.2
     for i, (fan_in_i, fan_out_i) in enumerate([(4, 85), (85, 85), (85, 2)]):
         np.testing.assert_allclose(scaled[f"layer{i}"]["amplitude"], code[f"layer{i}"][
             "amplitude"] * fan_out_i / fan_in_i ** 0.5, rtol=1e-6)
