@@ -60,6 +60,8 @@ class Config:
     num_minibatches: int = _flag(32, "minibatches per collected batch")
     accumulate: int = _flag(8, "minibatches whose gradients are averaged into one AdamW step")
     update_epochs: int = _flag(1, "passes over each collected batch (the paper: 1, 4 AdamW steps)")
+    target_kl: float = _flag(0.0, "skip a batch's remaining epochs once one ends above this "
+                                  "approx-KL (CleanRL's --target-kl); 0: off, as the paper")
     gamma: float = _flag(0.97, "discount")
     gae_lambda: float = _flag(0.95, "GAE lambda")
     normalize_rewards: bool = _flag(True, "divide rewards by the running std of the discounted "
@@ -417,15 +419,20 @@ def make_train(cfg: Config) -> Trainer:
         return (params, opt_state), {**metrics, "grad_norm": grad_norm}
 
     def update_epoch(carry, key):
-        batch, params, opt_state = carry
+        batch, params, opt_state, stopped = carry
         perm_key, loss_key = jax.random.split(key)
         perm = jax.random.permutation(perm_key, cfg.batch_size)
         shape = (updates_per_epoch, cfg.accumulate, minibatch_size)
         shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape(shape + x.shape[1:]), batch)
         keys = jax.random.split(loss_key, updates_per_epoch * cfg.accumulate).reshape(shape[:2] + (-1,))
-        (params, opt_state), metrics = jax.lax.scan(minibatch_update, (params, opt_state),
-                                                    (shuffled, keys))
-        return (batch, params, opt_state), metrics
+        updated, metrics = jax.lax.scan(minibatch_update, (params, opt_state), (shuffled, keys))
+        # CleanRL's early stop: once an epoch's last minibatch saw approx-KL above the target,
+        # the batch's later epochs keep parameters and optimiser state as they are.
+        params, opt_state = jax.tree_util.tree_map(lambda old, new: jnp.where(stopped, old, new),
+                                                   (params, opt_state), updated)
+        metrics["epochs_run"] = 1.0 - stopped  # summed over the epochs in learn
+        stopped = stopped | ((cfg.target_kl > 0) & (metrics["approx_kl"][-1] > cfg.target_kl))
+        return (batch, params, opt_state, stopped), metrics
 
     def collect(runner: RunnerState) -> tuple[RunnerState, Batch, dict]:
         """Roll out unroll_length steps of every env; GAE turns them into one flat batch."""
@@ -457,9 +464,12 @@ def make_train(cfg: Config) -> Trainer:
 
     def learn(params: dict, opt_state: AdamState, batch: Batch, key: jax.Array):
         """update_epochs passes of minibatch AdamW steps over one collected batch."""
-        (_, params, opt_state), metrics = jax.lax.scan(
-            update_epoch, (batch, params, opt_state), jax.random.split(key, cfg.update_epochs))
-        return params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics)
+        (_, params, opt_state, _), metrics = jax.lax.scan(
+            update_epoch, (batch, params, opt_state, jnp.array(False)),
+            jax.random.split(key, cfg.update_epochs))
+        epochs_run = metrics.pop("epochs_run").sum()
+        return params, opt_state, {**jax.tree_util.tree_map(jnp.mean, metrics),
+                                   "epochs_run": epochs_run}
 
     def train_iteration(runner: RunnerState, _):
         key, learn_key = jax.random.split(runner.key)

@@ -374,6 +374,26 @@ def test_first_minibatch_of_a_fresh_batch_has_ratio_one(rollout_trainer):
     assert abs(float(metrics["approx_kl"])) < 1e-6 and float(metrics["clip_fraction"]) == 0.0
 
 
+def test_target_kl_leaves_the_batch_after_the_epoch_that_passed_it(rollout_trainer):
+    trainer, collect, runner = rollout_trainer
+    _, batch, _ = collect(runner)
+
+    def learn(epochs, target_kl):
+        cfg = dataclasses.replace(trainer.cfg, update_epochs=epochs, target_kl=target_kl,
+                                  learning_rate=1e-2)
+        return jax.jit(R.make_train(cfg).learn)(runner.params, runner.opt_state, batch,
+                                                jax.random.PRNGKey(2))
+
+    off, unreached, passed = learn(3, 0.0), learn(3, 1e9), learn(3, 1e-9)
+    chex.assert_trees_all_equal(off[:2], unreached[:2])  # off and a target never reached
+    assert float(off[2]["epochs_run"]) == float(unreached[2]["epochs_run"]) == 3
+    assert int(off[1].count) == 3 * ROLLOUT.num_minibatches
+    # The first epoch's last minibatch already moved the policy: one epoch's AdamW steps, then
+    # nothing (split's first key does not depend on the count, so it is the same epoch).
+    assert float(passed[2]["epochs_run"]) == 1 and int(passed[1].count) == ROLLOUT.num_minibatches
+    chex.assert_trees_all_equal(passed[:2], learn(1, 0.0)[:2])
+
+
 def test_a_truncated_step_bootstraps_from_the_final_obs_not_the_reset_obs(rollout_trainer):
     trainer, collect, runner = rollout_trainer
     cfg, env = trainer.cfg, trainer.env
