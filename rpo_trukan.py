@@ -104,6 +104,12 @@ class Config:
                       "(the paper's, before every layer), layernorm-hidden (none before the "
                       "first), tanh (of each input, which keeps its own scale) or none",
                       choices=("layernorm", "layernorm-hidden", "tanh", "none"))
+    coef_init: str = _flag("reference", "coefficients ~ N(0, 0.01^2) as the TruKAN code (hidden "
+                           "layers nearly blind to the input), or N(0, 1 / (fan_in (k+1+K))), "
+                           "an MLP's input sensitivity (docs/tuning.md)",
+                           choices=("reference", "fan-in"))
+    head_scale: float = _flag(1.0, "the actor's output layer times this at init: 1 as the TruKAN "
+                                   "code; 0.01 first actions near 0 (docs/tuning.md)")
 
     def resolved(self) -> "Config":
         """Fill the per-task defaults that were left unset."""
@@ -147,6 +153,8 @@ def validate_network(cfg: Config) -> None:
         raise ValueError(f"--order and --num-knots must be >= 1, got {cfg.order}, {cfg.num_knots}")
     if not cfg.knot_low < cfg.knot_high:
         raise ValueError(f"--knot-low {cfg.knot_low} must be below --knot-high {cfg.knot_high}")
+    if cfg.head_scale <= 0:
+        raise ValueError(f"--head-scale must be positive, got {cfg.head_scale}")
 
 
 def fixed_knots(cfg: Config) -> jax.Array:
@@ -197,11 +205,14 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
     return (x - mean) * jax.lax.rsqrt(var + 1e-5) * scale + bias
 
 
-def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, norm: bool) -> dict:
-    """Coefficients ~ N(0, 1e-2^2) and zero bias, as the TruKAN reference code; with norm a
-    LayerNorm's scale and bias (its presence is what apply_layer reads)."""
+def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, norm: bool,
+               scale: float = 1.0) -> dict:
+    """Coefficients ~ N(0, 1e-2^2) (--coef-init fan-in: 1 / (fan_in (k+1+K))) times scale
+    (--head-scale) and zero bias, as the TruKAN reference code; with norm a LayerNorm's scale
+    and bias (its presence is what apply_layer reads)."""
     shape = (fan_in, fan_out, cfg.order + 1 + cfg.num_knots)
-    layer = {"coef": 1e-2 * jax.random.normal(key, shape), "bias": jnp.zeros(fan_out)}
+    std = 1e-2 if cfg.coef_init == "reference" else (fan_in * shape[-1]) ** -0.5
+    layer = {"coef": std * scale * jax.random.normal(key, shape), "bias": jnp.zeros(fan_out)}
     if norm:
         layer.update(ln_scale=jnp.ones(fan_in), ln_bias=jnp.zeros(fan_in))
     if cfg.learnable_knots:
@@ -252,7 +263,8 @@ def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: 
     sizes = [in_size, hidden, hidden, out_size]
     keys = jax.random.split(key, 3)
     norm = [cfg.norm == "layernorm"] + [cfg.norm in ("layernorm", "layernorm-hidden")] * 2
-    return {f"layer{i}": init_layer(keys[i], sizes[i], sizes[i + 1], cfg, norm[i])
+    scales = [1.0, 1.0, cfg.head_scale if out_size > 1 else 1.0]  # the actor: several outputs
+    return {f"layer{i}": init_layer(keys[i], sizes[i], sizes[i + 1], cfg, norm[i], scales[i])
             for i in range(3)}
 
 

@@ -189,7 +189,7 @@ def test_rpo_core_source_is_identical_to_rpo_trukan(module):
 def _shared_flags(module):
     network_flags = {"order", "num_knots", "knot_low", "knot_high", "learnable_knots", "knots",
                      "slow_lr_scale", "layer_norm", "norm", "grid", "grid_low",
-                     "grid_high", "activation", "head_scale", "amplitude_init"}
+                     "grid_high", "activation", "head_scale", "amplitude_init", "coef_init"}
     return {f.name: f.default for f in dataclasses.fields(module.Config)
             if f.name not in network_flags}
 

@@ -120,6 +120,33 @@ def test_layer_norm_and_tanh_keep_huge_inputs_finite_where_the_powers_overflow_w
         assert finite == (norm != "none"), norm  # x^3 cubed again by the next layer: inf
 
 
+def test_fan_in_coef_init_lets_the_hidden_layers_see_the_input_and_head_scale_the_actions():
+    """The TruKAN code's N(0, 0.01^2) leaves the second hidden layer almost constant over
+    standard-normal inputs; N(0, 1 / (fan_in (k+1+K))) gives it an MLP's spread or more."""
+    key, x = jax.random.PRNGKey(4), jax.random.normal(jax.random.PRNGKey(5), (1024, 4))
+    tanh = dataclasses.replace(CFG, norm="tanh")
+    fan_in = dataclasses.replace(tanh, coef_init="fan-in")
+    headed = dataclasses.replace(fan_in, head_scale=0.01)
+    code, scaled, small = (R.init_network(key, 4, 4, 63, cfg) for cfg in (tanh, fan_in, headed))
+
+    def hidden_spread(params, cfg):
+        h = x
+        for i in range(2):
+            h = R.apply_layer(params[f"layer{i}"], h, cfg)
+        return float(h.std(0).mean())
+
+    assert hidden_spread(code, tanh) < 0.01 and 0.05 < hidden_spread(scaled, fan_in) < 1.0
+    for i, fan_in_i in enumerate([4, 63, 63]):
+        np.testing.assert_allclose(scaled[f"layer{i}"]["coef"], code[f"layer{i}"]["coef"] / 1e-2
+                                   / (fan_in_i * (CFG.order + 1 + CFG.num_knots)) ** 0.5, rtol=1e-6)
+        head = 0.01 if i == 2 else 1.0  # only the actor's output layer
+        np.testing.assert_allclose(small[f"layer{i}"]["coef"], head * scaled[f"layer{i}"]["coef"],
+                                   rtol=1e-6)
+    critic = R.init_network(key, 4, 1, 63, headed)  # one output: the critic keeps its scale
+    chex.assert_trees_all_equal(critic["layer2"]["coef"], R.init_network(key, 4, 1, 63, fan_in)[
+        "layer2"]["coef"])
+
+
 @pytest.mark.parametrize("norm, layer_norms", [("layernorm", [True, True, True]),
                                                ("layernorm-hidden", [False, True, True]),
                                                ("tanh", [False, False, False])])
