@@ -3,11 +3,12 @@
     python scripts/first_actions.py [TASK ...]      (default: PointMass CartpoleSwingup)
 
 For each model at `--preset tuned` (SineKAN also with the SineKAN code's amplitudes, and with
-its whole init: --head-scale 1), three seeds initialised as a 3-seed run initialises them:
-each seed's mean action on the first observations of 64 envs (averaged over the envs), and
-how much the mean action and the actor's last hidden layer vary over 1,024 standard-normal
-inputs, the scale of normalised observations (std over the inputs, averaged over the units
-and seeds): how much the untrained network sees of its input.
+its whole init: --head-scale 1; TruKAN also with --coef-init fan-in --head-scale 0.01), three
+seeds initialised as a 3-seed run initialises them: each seed's mean action on the first
+observations of 64 envs (averaged over the envs), and how much the mean action and the
+actor's last hidden layer vary over 1,024 standard-normal inputs, the scale of normalised
+observations (std over the inputs, averaged over the units and seeds): how much the
+untrained network sees of its input.
 """
 
 from __future__ import annotations
@@ -27,8 +28,10 @@ import rpo_sinekan  # noqa: E402
 import rpo_trukan  # noqa: E402
 
 FAN_OUT = ["--amplitude-init", "fan-out"]  # the SineKAN code's amplitudes
+TRUKAN_FAN_IN = ["--coef-init", "fan-in", "--head-scale", "0.01"]  # tuned+fan-in-head
 MODELS = ((rpo_sinekan, ["--head-scale", "1", *FAN_OUT]), (rpo_sinekan, FAN_OUT),
-          (rpo_sinekan, []), (rpo_kan, []), (rpo_trukan, []), (rpo_mlp, []))
+          (rpo_sinekan, []), (rpo_kan, []), (rpo_trukan, []), (rpo_trukan, TRUKAN_FAN_IN),
+          (rpo_mlp, []))
 
 
 def last_hidden(module, actor: dict, x: jax.Array, cfg) -> jax.Array:
@@ -59,8 +62,9 @@ def describe(module, flags: list[str], task: str) -> str:
         mean = np.asarray(module.policy_mean_std(actor, x, trainer.cfg)[0])
         mean_spread.append(mean.std(0).mean())
         hidden_spread.append(float(last_hidden(module, actor, x, trainer.cfg).std(0).mean()))
-    head = (f", --head-scale {trainer.cfg.head_scale:g} --amplitude-init "
-            f"{trainer.cfg.amplitude_init}" if module is rpo_sinekan else "")
+    init = {rpo_sinekan: "amplitude_init", rpo_trukan: "coef_init"}.get(module)
+    head = (f", --head-scale {trainer.cfg.head_scale:g} --{init.replace('_', '-')} "
+            f"{getattr(trainer.cfg, init)}" if init else "")
     first = "; ".join(" ".join(f"{a:+.2f}" for a in m) for m in means)
     return (f"| {task} | {trainer.model}{head} | {first} | {np.mean(mean_spread):.4f} | "
             f"{np.mean(hidden_spread):.5f} |")

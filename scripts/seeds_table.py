@@ -35,11 +35,22 @@ ROWS = {
                                        [f"{SEEDS}/trukan-fixed-tuned-s3"]),
     "TruKAN-Fixed, `--preset tuned --ent-coef 0.002`": (
         ["results/ablation/tuned-ent/trukan-fixed-PointMass"], [f"{SEEDS}/trukan-fixed-tuned-ent-s3"]),
+    "TruKAN-Fixed, `--preset tuned --target-kl 0.05`": (
+        ["results/ablation/tuned+kl/trukan-fixed-PointMass"], [f"{SEEDS}/trukan-fixed-tuned+kl-s3"]),
+    "TruKAN-Fixed, `--preset tuned --coef-init fan-in --head-scale 0.01`": (
+        ["results/ablation/tuned+fan-in-head/trukan-fixed-PointMass"],
+        [f"{SEEDS}/trukan-fixed-tuned+fan-in-head-s3"]),
     "TruKAN-Learnable, `--preset tuned`": (["results/cpu-tuned/trukan-learnable-PointMass"],
                                            [f"{SEEDS}/trukan-learnable-tuned-s3"]),
     "TruKAN-Learnable, `--preset tuned --ent-coef 0.002`": (
         ["results/ablation/tuned-ent/trukan-learnable-PointMass"],
         [f"{SEEDS}/trukan-learnable-tuned-ent-s3"]),
+    "TruKAN-Learnable, `--preset tuned --target-kl 0.05`": (
+        ["results/ablation/tuned+kl/trukan-learnable-PointMass"],
+        [f"{SEEDS}/trukan-learnable-tuned+kl-s3"]),
+    "TruKAN-Learnable, `--preset tuned --coef-init fan-in --head-scale 0.01`": (
+        ["results/ablation/tuned+fan-in-head/trukan-learnable-PointMass"],
+        [f"{SEEDS}/trukan-learnable-tuned+fan-in-head-s3"]),
     "KAN, `--preset tuned`": (["results/cpu-tuned/kan-PointMass"], [f"{SEEDS}/kan-tuned-s3"]),
     "KAN, `--preset tuned --ent-coef 0.002`": (["results/ablation/tuned-ent/kan-PointMass"],
                                                [f"{SEEDS}/kan-tuned-ent-s3"]),
