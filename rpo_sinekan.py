@@ -21,11 +21,9 @@ import common
 # === Config ==================================================================================
 
 # The paper's per-task settings (stand / walk / run); any other task uses walk's.
-TASK_DEFAULTS = {
-    "stand": {"zeta": 0.001, "ent_coef": 3e-3, "learning_rate": 2e-5},
-    "walk": {"zeta": 0.1, "ent_coef": 2e-3, "learning_rate": 1e-3},
-    "run": {"zeta": 0.2, "ent_coef": 2e-3, "learning_rate": 1e-3},
-}
+TASK_DEFAULTS = {"stand": {"zeta": 0.001, "ent_coef": 3e-3, "learning_rate": 2e-5},
+                 "walk": {"zeta": 0.1, "ent_coef": 2e-3, "learning_rate": 1e-3},
+                 "run": {"zeta": 0.2, "ent_coef": 2e-3, "learning_rate": 1e-3}}
 
 # --preset NAME sets these flags together, an explicit flag wins (docs/tuning.md measured
 # them). paper: the defaults below. brax: Playground's Brax PPO for DM Control in this core's
@@ -368,10 +366,8 @@ def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config):
     pg_loss, approx_kl, clip_fraction = clipped_policy_loss(logp, batch.logp_old, advantage,
                                                             cfg.clip_eps)
     value = value_fn(params["critic"], batch.obs, cfg)
-    if cfg.clip_value:
-        v_loss = clipped_value_loss(value, batch.value_old, batch.ret, cfg.clip_eps)
-    else:
-        v_loss = 0.5 * ((value - batch.ret) ** 2).mean()
+    v_loss = (clipped_value_loss(value, batch.value_old, batch.ret, cfg.clip_eps) if cfg.clip_value
+              else 0.5 * ((value - batch.ret) ** 2).mean())
     entropy = gaussian_entropy(std).mean()
     loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
     metrics = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy,
@@ -481,10 +477,8 @@ def make_train(cfg: Config) -> Trainer:
 
     def init(key: jax.Array) -> RunnerState:
         key, actor_key, critic_key, env_key = jax.random.split(key, 4)
-        params = {
-            "actor": init_network(actor_key, env.obs_size, 2 * env.action_size, hidden, cfg),
-            "critic": init_network(critic_key, env.obs_size, 1, hidden, cfg),
-        }
+        params = {"actor": init_network(actor_key, env.obs_size, 2 * env.action_size, hidden, cfg),
+                  "critic": init_network(critic_key, env.obs_size, 1, hidden, cfg)}
         env_state, obs = env.reset(env_key, stagger=True)
         return RunnerState(params, adamw_init(params), common.init_obs_stats(env.obs_size),
                            common.init_obs_stats(1), jnp.zeros(cfg.num_envs), env_state, obs, key)
@@ -525,13 +519,12 @@ def make_train(cfg: Config) -> Trainer:
         shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape(shape + x.shape[1:]), batch)
         keys = jax.random.split(loss_key, updates_per_epoch * cfg.accumulate).reshape(shape[:2] + (-1,))
         updated, metrics = jax.lax.scan(minibatch_update, (params, opt_state), (shuffled, keys))
-        # CleanRL's early stop: once an epoch's last minibatch saw approx-KL above the target,
-        # the batch's later epochs keep parameters and optimiser state as they are.
-        params, opt_state = jax.tree_util.tree_map(lambda old, new: jnp.where(stopped, old, new),
-                                                   (params, opt_state), updated)
-        metrics["epochs_run"] = 1.0 - stopped  # summed over the epochs in learn
-        stopped = stopped | ((cfg.target_kl > 0) & (metrics["approx_kl"][-1] > cfg.target_kl))
-        return (batch, params, opt_state, stopped), metrics
+        metrics["epochs_run"] = cfg.update_epochs * (1.0 - stopped)  # learn's mean: the count
+        if cfg.target_kl > 0:  # CleanRL's early stop: the epochs after one that ends above it skip
+            updated = jax.tree_util.tree_map(lambda old, new: jnp.where(stopped, old, new),
+                                             (params, opt_state), updated)
+            stopped = stopped | (metrics["approx_kl"][-1] > cfg.target_kl)
+        return (batch, *updated, stopped), metrics
 
     def collect(runner: RunnerState) -> tuple[RunnerState, Batch, dict]:
         """Roll out unroll_length steps of every env; GAE turns them into one flat batch."""
@@ -566,9 +559,7 @@ def make_train(cfg: Config) -> Trainer:
         (_, params, opt_state, _), metrics = jax.lax.scan(
             update_epoch, (batch, params, opt_state, jnp.array(False)),
             jax.random.split(key, cfg.update_epochs))
-        epochs_run = metrics.pop("epochs_run").sum()
-        return params, opt_state, {**jax.tree_util.tree_map(jnp.mean, metrics),
-                                   "epochs_run": epochs_run}
+        return params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics)
 
     def train_iteration(runner: RunnerState, _):
         key, learn_key = jax.random.split(runner.key)
@@ -578,12 +569,9 @@ def make_train(cfg: Config) -> Trainer:
 
     def train_chunk(runner: RunnerState):
         runner, metrics = jax.lax.scan(train_iteration, runner, None, cfg.iterations_per_chunk)
-        episodes = metrics.pop("episodes").sum()
-        episode_return_sum = metrics.pop("episode_return_sum").sum()
-        metrics = jax.tree_util.tree_map(jnp.mean, metrics)
-        metrics["train_episodes"] = episodes
-        metrics["train_episode_return"] = episode_return_sum / jnp.maximum(episodes, 1)
-        return runner, metrics
+        episodes, returns = metrics.pop("episodes").sum(), metrics.pop("episode_return_sum").sum()
+        return runner, {**jax.tree_util.tree_map(jnp.mean, metrics), "train_episodes": episodes,
+                        "train_episode_return": returns / jnp.maximum(episodes, 1)}
 
     def deterministic_policy(policy, obs, _key):
         actor, stats = policy

@@ -21,11 +21,9 @@ import common
 # === Config ==================================================================================
 
 # The paper's per-task settings (stand / walk / run); any other task uses walk's.
-TASK_DEFAULTS = {
-    "stand": {"zeta": 0.001, "ent_coef": 3e-3, "learning_rate": 2e-5},
-    "walk": {"zeta": 0.1, "ent_coef": 2e-3, "learning_rate": 1e-3},
-    "run": {"zeta": 0.2, "ent_coef": 2e-3, "learning_rate": 1e-3},
-}
+TASK_DEFAULTS = {"stand": {"zeta": 0.001, "ent_coef": 3e-3, "learning_rate": 2e-5},
+                 "walk": {"zeta": 0.1, "ent_coef": 2e-3, "learning_rate": 1e-3},
+                 "run": {"zeta": 0.2, "ent_coef": 2e-3, "learning_rate": 1e-3}}
 
 # --preset NAME sets these flags together, an explicit flag wins (docs/tuning.md measured
 # them). paper: the defaults below. brax: Playground's Brax PPO for DM Control in this core's
@@ -36,8 +34,7 @@ BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate":
         "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
         "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
 CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": BRAX}  # the same in every rpo file
-# What a preset sets in this file's network: tuned bounds the powers' inputs by tanh.
-PRESETS = common.merge_presets(CORE_PRESETS, {"tuned": {"norm": "tanh"}})
+PRESETS = common.merge_presets(CORE_PRESETS, {"tuned": {"norm": "tanh"}})  # tanh-bounded inputs
 
 
 _flag = common.flag  # a field with its --help text
@@ -100,16 +97,12 @@ class Config:
     knots: str = _flag("shared", "shared: one knot sequence per input for all outputs; per-output: "
                        "one per (input, output) edge", choices=("shared", "per-output"))
     slow_lr_scale: float = _flag(0.1, "learning-rate multiplier for the knots")
-    norm: str = _flag("layernorm", "what bounds each layer's inputs for the powers: layernorm "
-                      "(the paper's, before every layer), layernorm-hidden (none before the "
-                      "first), tanh (of each input, which keeps its own scale) or none",
+    norm: str = _flag("layernorm", "what bounds each layer's inputs: layernorm (the paper's, every "
+                      "layer), layernorm-hidden (none before the first), tanh (each input) or none",
                       choices=("layernorm", "layernorm-hidden", "tanh", "none"))
-    coef_init: str = _flag("reference", "coefficients ~ N(0, 0.01^2) as the TruKAN code (hidden "
-                           "layers nearly blind to the input), or N(0, 1 / (fan_in (k+1+K))), "
-                           "an MLP's input sensitivity (docs/tuning.md)",
-                           choices=("reference", "fan-in"))
-    head_scale: float = _flag(1.0, "the actor's output layer times this at init: 1 as the TruKAN "
-                                   "code; 0.01 first actions near 0 (docs/tuning.md)")
+    coef_init: str = _flag("reference", "coefficients N(0, 0.01^2) as the TruKAN code, or fan-in: "
+                           "N(0, 1 / (fan_in (k+1+K)))", choices=("reference", "fan-in"))
+    head_scale: float = _flag(1.0, "the actor's output layer times this at init (0.01: ~0 actions)")
 
     def resolved(self) -> "Config":
         """Fill the per-task defaults that were left unset."""
@@ -138,8 +131,7 @@ def model_name(cfg: Config) -> str:
     return f"TruKAN-{'Learnable' if cfg.learnable_knots else 'Fixed'}"
 
 
-# Leaves that hold knot positions, not weights: no weight decay (it would pull them back to
-# the uniform grid), and not counted when the width is chosen (Fixed and Learnable share it).
+# Knot positions, not weights: no weight decay (it pulls them to the grid), not counted in the width
 KNOT_LEAVES = ("knot_logits",)
 
 
@@ -207,9 +199,7 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
 
 def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, norm: bool,
                scale: float = 1.0) -> dict:
-    """Coefficients ~ N(0, 1e-2^2) (--coef-init fan-in: 1 / (fan_in (k+1+K))) times scale
-    (--head-scale) and zero bias, as the TruKAN reference code; with norm a LayerNorm's scale
-    and bias (its presence is what apply_layer reads)."""
+    """Coefficients ~ N(0, 0.01^2) as the TruKAN code (fan-in: 1 / (fan_in (k+1+K))) x scale."""
     shape = (fan_in, fan_out, cfg.order + 1 + cfg.num_knots)
     std = 1e-2 if cfg.coef_init == "reference" else (fan_in * shape[-1]) ** -0.5
     layer = {"coef": std * scale * jax.random.normal(key, shape), "bias": jnp.zeros(fan_out)}
@@ -260,8 +250,7 @@ def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
 
 
 def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
-    sizes = [in_size, hidden, hidden, out_size]
-    keys = jax.random.split(key, 3)
+    sizes, keys = [in_size, hidden, hidden, out_size], jax.random.split(key, 3)
     norm = [cfg.norm == "layernorm"] + [cfg.norm in ("layernorm", "layernorm-hidden")] * 2
     scales = [1.0, 1.0, cfg.head_scale if out_size > 1 else 1.0]  # the actor: several outputs
     return {f"layer{i}": init_layer(keys[i], sizes[i], sizes[i + 1], cfg, norm[i], scales[i])
@@ -380,10 +369,8 @@ def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config):
     pg_loss, approx_kl, clip_fraction = clipped_policy_loss(logp, batch.logp_old, advantage,
                                                             cfg.clip_eps)
     value = value_fn(params["critic"], batch.obs, cfg)
-    if cfg.clip_value:
-        v_loss = clipped_value_loss(value, batch.value_old, batch.ret, cfg.clip_eps)
-    else:
-        v_loss = 0.5 * ((value - batch.ret) ** 2).mean()
+    v_loss = (clipped_value_loss(value, batch.value_old, batch.ret, cfg.clip_eps) if cfg.clip_value
+              else 0.5 * ((value - batch.ret) ** 2).mean())
     entropy = gaussian_entropy(std).mean()
     loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
     metrics = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy,
@@ -493,10 +480,8 @@ def make_train(cfg: Config) -> Trainer:
 
     def init(key: jax.Array) -> RunnerState:
         key, actor_key, critic_key, env_key = jax.random.split(key, 4)
-        params = {
-            "actor": init_network(actor_key, env.obs_size, 2 * env.action_size, hidden, cfg),
-            "critic": init_network(critic_key, env.obs_size, 1, hidden, cfg),
-        }
+        params = {"actor": init_network(actor_key, env.obs_size, 2 * env.action_size, hidden, cfg),
+                  "critic": init_network(critic_key, env.obs_size, 1, hidden, cfg)}
         env_state, obs = env.reset(env_key, stagger=True)
         return RunnerState(params, adamw_init(params), common.init_obs_stats(env.obs_size),
                            common.init_obs_stats(1), jnp.zeros(cfg.num_envs), env_state, obs, key)
@@ -537,13 +522,12 @@ def make_train(cfg: Config) -> Trainer:
         shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape(shape + x.shape[1:]), batch)
         keys = jax.random.split(loss_key, updates_per_epoch * cfg.accumulate).reshape(shape[:2] + (-1,))
         updated, metrics = jax.lax.scan(minibatch_update, (params, opt_state), (shuffled, keys))
-        # CleanRL's early stop: once an epoch's last minibatch saw approx-KL above the target,
-        # the batch's later epochs keep parameters and optimiser state as they are.
-        params, opt_state = jax.tree_util.tree_map(lambda old, new: jnp.where(stopped, old, new),
-                                                   (params, opt_state), updated)
-        metrics["epochs_run"] = 1.0 - stopped  # summed over the epochs in learn
-        stopped = stopped | ((cfg.target_kl > 0) & (metrics["approx_kl"][-1] > cfg.target_kl))
-        return (batch, params, opt_state, stopped), metrics
+        metrics["epochs_run"] = cfg.update_epochs * (1.0 - stopped)  # learn's mean: the count
+        if cfg.target_kl > 0:  # CleanRL's early stop: the epochs after one that ends above it skip
+            updated = jax.tree_util.tree_map(lambda old, new: jnp.where(stopped, old, new),
+                                             (params, opt_state), updated)
+            stopped = stopped | (metrics["approx_kl"][-1] > cfg.target_kl)
+        return (batch, *updated, stopped), metrics
 
     def collect(runner: RunnerState) -> tuple[RunnerState, Batch, dict]:
         """Roll out unroll_length steps of every env; GAE turns them into one flat batch."""
@@ -578,9 +562,7 @@ def make_train(cfg: Config) -> Trainer:
         (_, params, opt_state, _), metrics = jax.lax.scan(
             update_epoch, (batch, params, opt_state, jnp.array(False)),
             jax.random.split(key, cfg.update_epochs))
-        epochs_run = metrics.pop("epochs_run").sum()
-        return params, opt_state, {**jax.tree_util.tree_map(jnp.mean, metrics),
-                                   "epochs_run": epochs_run}
+        return params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics)
 
     def train_iteration(runner: RunnerState, _):
         key, learn_key = jax.random.split(runner.key)
@@ -590,12 +572,9 @@ def make_train(cfg: Config) -> Trainer:
 
     def train_chunk(runner: RunnerState):
         runner, metrics = jax.lax.scan(train_iteration, runner, None, cfg.iterations_per_chunk)
-        episodes = metrics.pop("episodes").sum()
-        episode_return_sum = metrics.pop("episode_return_sum").sum()
-        metrics = jax.tree_util.tree_map(jnp.mean, metrics)
-        metrics["train_episodes"] = episodes
-        metrics["train_episode_return"] = episode_return_sum / jnp.maximum(episodes, 1)
-        return runner, metrics
+        episodes, returns = metrics.pop("episodes").sum(), metrics.pop("episode_return_sum").sum()
+        return runner, {**jax.tree_util.tree_map(jnp.mean, metrics), "train_episodes": episodes,
+                        "train_episode_return": returns / jnp.maximum(episodes, 1)}
 
     def deterministic_policy(policy, obs, _key):
         actor, stats = policy
