@@ -98,6 +98,7 @@ def _error_line(capsys):
     (["--num-minibatches", "64", "--accumulate", "24"], "not a multiple of --accumulate 24"),
     (["--num-knots", "0"], "--order and --num-knots must be >= 1"),
     (["--target-kl", "-0.1"], "--target-kl must be >= 0 (0: off)"),
+    (["--head-scale", "0"], "--head-scale must be positive"),
 ])
 def test_bad_sizes_and_names_give_one_line_and_exit_2(args, message, capsys, tmp_path):
     assert R.main(args + ["--run-dir", str(tmp_path / "never")]) == 2
