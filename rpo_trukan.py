@@ -34,7 +34,8 @@ BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate":
         "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
         "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
 CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": BRAX}  # the same in every rpo file
-PRESETS = common.merge_presets(CORE_PRESETS, {"tuned": {"norm": "tanh"}})  # tanh-bounded inputs
+PRESETS = common.merge_presets(CORE_PRESETS, {"tuned": {"norm": "tanh", "coef_init": "fan-in",
+                                                        "head_scale": 0.01}})  # tuning.md
 
 
 _flag = common.flag  # a field with its --help text
@@ -242,11 +243,10 @@ def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
     """For edges.png: x (B, I) -> the values the edges see (bounded_inputs), the knots and phi,
     (G, I) -> (G, I, O), every phi_io(u) = sum_f coef_iof basis_f(u) (the bias is the node's)."""
     u, knots = bounded_inputs(layer, x, cfg), layer_knots(layer, cfg)
-    pattern = "gif,iof->gio" if knots.ndim == 2 else "giof,iof->gio"
+    spec = "gif,iof->gio" if knots.ndim == 2 else "giof,iof->gio"
     return {"inputs": u, "knots": knots,
             "initial_knots": jnp.broadcast_to(fixed_knots(cfg), knots.shape),
-            "phi": lambda grid: jnp.einsum(pattern, trukan_basis(grid, knots, cfg.order),
-                                           layer["coef"])}
+            "phi": lambda g: jnp.einsum(spec, trukan_basis(g, knots, cfg.order), layer["coef"])}
 
 
 def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:

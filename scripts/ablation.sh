@@ -48,23 +48,29 @@ declare -A FLAGS=(
   [tuned-fan-out]="--preset tuned --amplitude-init fan-out"  # SineKAN only: the code's amplitudes
   [tuned-ent-fan-out]="--preset tuned --ent-coef 0.002 --amplitude-init fan-out"  # SineKAN only
   [tuned+std0.5]="--preset tuned --max-std 0.5"  # the std bound halved: the bonus holds it there
-  [tuned+fan-in-head]="--preset tuned --coef-init fan-in --head-scale 0.01"  # TruKAN only
+  [tuned-reference-init]="--preset tuned --coef-init reference --head-scale 1"  # TruKAN only
   [tuned+kl]="--preset tuned --target-kl 0.05"  # CleanRL's early stop against the falls
   [tuned-rewards]="--preset tuned --normalize-rewards --reward-scale 1 --clip-value"
   [tuned+zeta]="--preset tuned --zeta 0.1"  # RPO's perturbation at the walk task's zeta
   [tuned+zeta+rollout]="--preset tuned --zeta 0.1 --perturb rollout"  # and Algorithm 1's placement
   [tuned+zeta+rollout+floor]="--preset tuned --zeta 0.1 --perturb rollout --min-std 0.1"  # std >= zeta
 )
+# TruKAN's cells of these settings ran before tuned set TruKAN's --coef-init fan-in --head-scale
+# 0.01, so they keep the TruKAN code's init (as tuned-reference-init, the former tuned cells).
+REFERENCE_INIT=(tuned-gamma tuned-epochs tuned-ent tuned-rewards tuned+std0.5 tuned+kl tuned+zeta
+                tuned+zeta+rollout tuned+zeta+rollout+floor)
 declare -A FILE=([mlp]=rpo_mlp.py [trukan-fixed]=rpo_trukan.py [kan]=rpo_kan.py
                  [sinekan]=rpo_sinekan.py [trukan-learnable]="rpo_trukan.py --learnable-knots")
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
 for setting in "${@:-${!FLAGS[@]}}"; do
   [ -n "${FLAGS[$setting]+x}" ] || { echo "error: unknown setting $setting" >&2; exit 2; }
   for task in $TASKS; do for model in $MODELS; do
-    dir=results/ablation/$setting/$model-$task
+    dir=results/ablation/$setting/$model-$task flags=${FLAGS[$setting]}
+    if [[ $model == trukan-* && " ${REFERENCE_INIT[*]} " == *" $setting "* ]]; then
+      flags+=" --coef-init reference --head-scale 1"; fi
     if grep -qs "\"env_steps\": $STEPS," "$dir/metrics.jsonl"; then echo "$dir: finished"
     elif [ -f "$dir/checkpoint.npz" ]; then $PY ${FILE[$model]%% *} --resume "$dir"
-    else rm -rf "$dir"; $PY ${FILE[$model]} --task "$task" $SIZE ${FLAGS[$setting]} --run-dir "$dir"
+    else rm -rf "$dir"; $PY ${FILE[$model]} --task "$task" $SIZE $flags --run-dir "$dir"
     fi
   done; done
 done

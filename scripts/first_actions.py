@@ -3,7 +3,7 @@
     python scripts/first_actions.py [TASK ...]      (default: PointMass CartpoleSwingup)
 
 For each model at `--preset tuned` (SineKAN also with the SineKAN code's amplitudes, and with
-its whole init: --head-scale 1; TruKAN also with --coef-init fan-in --head-scale 0.01), three
+its whole init: --head-scale 1; TruKAN also with the TruKAN code's init), three
 seeds initialised as a 3-seed run initialises them: each seed's mean action on the first
 observations of 64 envs (averaged over the envs), and how much the mean action and the
 actor's last hidden layer vary over 1,024 standard-normal inputs, the scale of normalised
@@ -28,9 +28,9 @@ import rpo_sinekan  # noqa: E402
 import rpo_trukan  # noqa: E402
 
 FAN_OUT = ["--amplitude-init", "fan-out"]  # the SineKAN code's amplitudes
-TRUKAN_FAN_IN = ["--coef-init", "fan-in", "--head-scale", "0.01"]  # tuned+fan-in-head
+TRUKAN_REFERENCE = ["--coef-init", "reference", "--head-scale", "1"]  # tuned-reference-init
 MODELS = ((rpo_sinekan, ["--head-scale", "1", *FAN_OUT]), (rpo_sinekan, FAN_OUT),
-          (rpo_sinekan, []), (rpo_kan, []), (rpo_trukan, []), (rpo_trukan, TRUKAN_FAN_IN),
+          (rpo_sinekan, []), (rpo_kan, []), (rpo_trukan, TRUKAN_REFERENCE), (rpo_trukan, []),
           (rpo_mlp, []))
 
 

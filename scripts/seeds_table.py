@@ -17,7 +17,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 SEEDS = ROOT / "results/pointmass-seeds"
 # setting: (its run dirs for seeds 0-2, for seeds 3-5), None where not run; "tanh, FLAGS" is
-# `--preset brax --activation tanh FLAGS` (these ran before the brax preset set SiLU)
+# `--preset brax --activation tanh FLAGS` (these ran before the brax preset set SiLU);
+# "reference init, FLAGS" is `--preset tuned --coef-init reference --head-scale 1 FLAGS` (TruKAN's
+# rows that ran before tuned set its fan-in init)
 ROWS = {
     "Brax PPO": ([f"results/cpu/brax_ppo-PointMass-s{s}" for s in range(3)],
                  [f"{SEEDS}/brax_ppo-s{s}" for s in (3, 4, 5)]),
@@ -32,25 +34,27 @@ ROWS = {
     "MLP, `--preset brax --ent-coef 0.002` (= `tuned-ent`)": (
         ["results/ablation/brax-ent/mlp-PointMass"], [f"{SEEDS}/mlp-brax+ent0.002-s3"]),
     "TruKAN-Fixed, `--preset tuned`": (["results/cpu-tuned/trukan-fixed-PointMass"],
-                                       [f"{SEEDS}/trukan-fixed-tuned-s3"]),
-    "TruKAN-Fixed, `--preset tuned --ent-coef 0.002`": (
-        ["results/ablation/tuned-ent/trukan-fixed-PointMass"], [f"{SEEDS}/trukan-fixed-tuned-ent-s3"]),
-    "TruKAN-Fixed, `--preset tuned --target-kl 0.05`": (
-        ["results/ablation/tuned+kl/trukan-fixed-PointMass"], [f"{SEEDS}/trukan-fixed-tuned+kl-s3"]),
-    "TruKAN-Fixed, `--preset tuned --coef-init fan-in --head-scale 0.01`": (
-        ["results/ablation/tuned+fan-in-head/trukan-fixed-PointMass"],
-        [f"{SEEDS}/trukan-fixed-tuned+fan-in-head-s3"]),
+        [f"{SEEDS}/trukan-fixed-tuned-s3"]),
+    "TruKAN-Fixed, reference init": (
+        ["results/ablation/tuned-reference-init/trukan-fixed-PointMass"],
+        [f"{SEEDS}/trukan-fixed-tuned-reference-init-s3"]),
+    "TruKAN-Fixed, reference init, `--ent-coef 0.002`": (
+        ["results/ablation/tuned-ent/trukan-fixed-PointMass"],
+        [f"{SEEDS}/trukan-fixed-tuned-ent-s3"]),
+    "TruKAN-Fixed, reference init, `--target-kl 0.05`": (
+        ["results/ablation/tuned+kl/trukan-fixed-PointMass"],
+        [f"{SEEDS}/trukan-fixed-tuned+kl-s3"]),
     "TruKAN-Learnable, `--preset tuned`": (["results/cpu-tuned/trukan-learnable-PointMass"],
-                                           [f"{SEEDS}/trukan-learnable-tuned-s3"]),
-    "TruKAN-Learnable, `--preset tuned --ent-coef 0.002`": (
+        [f"{SEEDS}/trukan-learnable-tuned-s3"]),
+    "TruKAN-Learnable, reference init": (
+        ["results/ablation/tuned-reference-init/trukan-learnable-PointMass"],
+        [f"{SEEDS}/trukan-learnable-tuned-reference-init-s3"]),
+    "TruKAN-Learnable, reference init, `--ent-coef 0.002`": (
         ["results/ablation/tuned-ent/trukan-learnable-PointMass"],
         [f"{SEEDS}/trukan-learnable-tuned-ent-s3"]),
-    "TruKAN-Learnable, `--preset tuned --target-kl 0.05`": (
+    "TruKAN-Learnable, reference init, `--target-kl 0.05`": (
         ["results/ablation/tuned+kl/trukan-learnable-PointMass"],
         [f"{SEEDS}/trukan-learnable-tuned+kl-s3"]),
-    "TruKAN-Learnable, `--preset tuned --coef-init fan-in --head-scale 0.01`": (
-        ["results/ablation/tuned+fan-in-head/trukan-learnable-PointMass"],
-        [f"{SEEDS}/trukan-learnable-tuned+fan-in-head-s3"]),
     "KAN, `--preset tuned`": (["results/cpu-tuned/kan-PointMass"], [f"{SEEDS}/kan-tuned-s3"]),
     "KAN, `--preset tuned --ent-coef 0.002`": (["results/ablation/tuned-ent/kan-PointMass"],
                                                [f"{SEEDS}/kan-tuned-ent-s3"]),
