@@ -67,7 +67,8 @@ def plot_runs(run_dirs: list[str], out: str) -> None:
         title = common.panel_title(task)
         if len(models) == 1:
             title = common.panel_title(task, models[0], len(curves[(task, models[0])]))
-        common.finish_axes(ax, title)
+        # the rpo files evaluate the mean action; Brax PPO samples unless --deterministic-eval
+        common.finish_axes(ax, title, "eval episode return (RPO: mean action)")
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)

@@ -1038,10 +1038,10 @@ def seeds_text(seeds: int) -> str:
     return f"{seeds} seed{'s' * (seeds > 1)}"
 
 
-def finish_axes(ax: Any, title: str) -> None:
+def finish_axes(ax: Any, title: str, ylabel: str = "eval episode return (mean action)") -> None:
     ax.set_title(title, fontsize=10)
     ax.set_xlabel("environment steps (millions)")
-    ax.set_ylabel("eval episode return (deterministic policy)")
+    ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
 
