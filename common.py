@@ -1038,7 +1038,7 @@ def seeds_text(seeds: int) -> str:
     return f"{seeds} seed{'s' * (seeds > 1)}"
 
 
-def finish_axes(ax: Any, title: str, ylabel: str = "eval episode return (mean action)") -> None:
+def finish_axes(ax: Any, title: str, ylabel: str) -> None:
     ax.set_title(title, fontsize=10)
     ax.set_xlabel("environment steps (millions)")
     ax.set_ylabel(ylabel)
@@ -1052,7 +1052,11 @@ def plot_learning_curve(run_dir: str | os.PathLike, out: str | os.PathLike | Non
     curves, plt = seed_curves(records), pyplot()
     fig, ax = plt.subplots(figsize=(5, 4))
     draw_curve(ax, config["model"], curves, records)
-    finish_axes(ax, panel_title(config["task"], config["model"], len(curves)))
+    # an rpo file's run (its config names the file) evaluates the mean action, brax_ppo.py's
+    # samples the policy unless --deterministic-eval
+    policy = "mean" if "algorithm" in config or config.get("deterministic_eval") else "sampled"
+    finish_axes(ax, panel_title(config["task"], config["model"], len(curves)),
+                f"eval episode return ({policy} action)")
     fig.tight_layout()
     fig.savefig(out or Path(run_dir) / "learning_curve.png", dpi=120)
     plt.close(fig)

@@ -262,6 +262,20 @@ def test_a_one_seed_curve_is_shaded_over_its_evaluation_episodes(tmp_path):
     assert (tmp_path / "one.png").stat().st_size > 10_000 and metrics.exists()
 
 
+def test_a_runs_curve_says_whether_it_evaluated_the_mean_or_a_sampled_action(tmp_path, monkeypatch):
+    labels, finish_axes = [], common.finish_axes
+    monkeypatch.setattr(common, "finish_axes",
+                        lambda ax, title, ylabel: labels.append(ylabel) or finish_axes(ax, title, ylabel))
+    runs = {"rpo": {"algorithm": "rpo_trukan"}, "brax": {"deterministic_eval": False},
+            "brax-mean": {"deterministic_eval": True}}
+    for name, extra in runs.items():  # an rpo file's config names it; brax_ppo.py's has its flag
+        _fake_run(tmp_path / name, "TruKAN-Fixed" if name == "rpo" else "Brax-PPO", 0, 0.0)
+        config = json.loads((tmp_path / name / "config.json").read_text())
+        (tmp_path / name / "config.json").write_text(json.dumps({**config, **extra}))
+        common.plot_learning_curve(tmp_path / name)
+    assert labels == [f"eval episode return ({policy} action)" for policy in ("mean", "sampled", "mean")]
+
+
 def test_plot_command_fails_cleanly_on_a_missing_run(tmp_path):
     result = subprocess.run([sys.executable, str(analyze.__file__), "plot", str(tmp_path / "x"),
                              "-o", str(tmp_path / "f.png")], capture_output=True, text=True)
