@@ -50,6 +50,7 @@ declare -A FLAGS=(
   [tuned+std0.5]="--preset tuned --max-std 0.5"  # the std bound halved: the bonus holds it there
   [tuned-reference-init]="--preset tuned --coef-init reference --head-scale 1"  # TruKAN only
   [tuned+kl]="--preset tuned --target-kl 0.05"  # CleanRL's early stop against the falls
+  [tuned+lr3e-4]="--preset tuned --learning-rate 3e-4"  # smaller steps against the falls
   [tuned-rewards]="--preset tuned --normalize-rewards --reward-scale 1 --clip-value"
   [tuned+zeta]="--preset tuned --zeta 0.1"  # RPO's perturbation at the walk task's zeta
   [tuned+zeta+rollout]="--preset tuned --zeta 0.1 --perturb rollout"  # and Algorithm 1's placement
