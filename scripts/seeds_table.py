@@ -35,6 +35,9 @@ ROWS = {
         ["results/ablation/brax-ent/mlp-PointMass"], [f"{SEEDS}/mlp-brax+ent0.002-s3"]),
     "TruKAN-Fixed, `--preset tuned`": (["results/cpu-tuned/trukan-fixed-PointMass"],
         [f"{SEEDS}/trukan-fixed-tuned-s3"]),
+    "TruKAN-Fixed, `--preset tuned --learning-rate 3e-4`": (
+        ["results/ablation/tuned+lr3e-4/trukan-fixed-PointMass"],
+        [f"{SEEDS}/trukan-fixed-tuned+lr3e-4-s3"]),
     "TruKAN-Fixed, reference init": (
         ["results/ablation/tuned-reference-init/trukan-fixed-PointMass"],
         [f"{SEEDS}/trukan-fixed-tuned-reference-init-s3"]),
@@ -46,6 +49,9 @@ ROWS = {
         [f"{SEEDS}/trukan-fixed-tuned+kl-s3"]),
     "TruKAN-Learnable, `--preset tuned`": (["results/cpu-tuned/trukan-learnable-PointMass"],
         [f"{SEEDS}/trukan-learnable-tuned-s3"]),
+    "TruKAN-Learnable, `--preset tuned --learning-rate 3e-4`": (
+        ["results/ablation/tuned+lr3e-4/trukan-learnable-PointMass"],
+        [f"{SEEDS}/trukan-learnable-tuned+lr3e-4-s3"]),
     "TruKAN-Learnable, reference init": (
         ["results/ablation/tuned-reference-init/trukan-learnable-PointMass"],
         [f"{SEEDS}/trukan-learnable-tuned-reference-init-s3"]),
@@ -60,6 +66,8 @@ ROWS = {
                                                [f"{SEEDS}/kan-tuned-ent-s3"]),
     "SineKAN, `--preset tuned`": (["results/cpu-tuned/sinekan-PointMass"],
                                   [f"{SEEDS}/sinekan-tuned-s3"]),
+    "SineKAN, `--preset tuned --learning-rate 3e-4`": (
+        ["results/ablation/tuned+lr3e-4/sinekan-PointMass"], None),
     "SineKAN, `--preset tuned --amplitude-init fan-out`": (
         ["results/ablation/tuned-fan-out/sinekan-PointMass"], [f"{SEEDS}/sinekan-tuned-fan-out-s3"]),
 }
