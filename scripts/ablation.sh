@@ -6,6 +6,7 @@
 #
 #   bash scripts/ablation.sh [SETTING ...]      (default: every setting below)
 #   MODELS="mlp trukan-fixed" TASKS="PointMass CartpoleSwingup WalkerWalk" bash scripts/ablation.sh
+#   DRY_RUN=1 bash scripts/ablation.sh SETTING   # print each cell's command, run nothing
 #
 # Each cell is results/ablation/SETTING/MODEL-TASK (metrics.jsonl, config.json); a finished
 # cell is skipped and an unfinished one resumed from its checkpoint. The paper setting itself
@@ -69,6 +70,7 @@ for setting in "${@:-${!FLAGS[@]}}"; do
     dir=results/ablation/$setting/$model-$task flags=${FLAGS[$setting]}
     if [[ $model == trukan-* && " ${REFERENCE_INIT[*]} " == *" $setting "* ]]; then
       flags+=" --coef-init reference --head-scale 1"; fi
+    if [ -n "${DRY_RUN:-}" ]; then echo "${FILE[$model]} --task $task $SIZE $flags --run-dir $dir"; continue; fi
     if grep -qs "\"env_steps\": $STEPS," "$dir/metrics.jsonl"; then echo "$dir: finished"
     elif [ -f "$dir/checkpoint.npz" ]; then $PY ${FILE[$model]%% *} --resume "$dir"
     else rm -rf "$dir"; $PY ${FILE[$model]} --task "$task" $SIZE $flags --run-dir "$dir"

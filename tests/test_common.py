@@ -376,6 +376,34 @@ def test_the_results_page_shows_the_table_of_the_committed_cpu_grid():
     assert table in (root / "docs" / "results.md").read_text()
 
 
+def test_every_committed_ablation_cell_ran_with_the_flags_ablation_sh_gives_it():
+    # config.json's flags against the command scripts/ablation.sh prints for that cell now: a
+    # preset or setting changed without its cells' book-keeping fails here (see tuning.md)
+    import rpo_kan
+    import rpo_mlp
+    import rpo_sinekan
+    import rpo_trukan
+
+    root = Path(common.__file__).parent
+    cells = sorted((root / "results" / "ablation").glob("*/*"))
+    env = {**os.environ, "DRY_RUN": "1", "MODELS": "mlp trukan-fixed trukan-learnable kan sinekan",
+           "TASKS": "PointMass CartpoleSwingup WalkerWalk"}
+    printed = subprocess.run(["bash", "scripts/ablation.sh", *sorted({c.parent.name for c in cells})],
+                             cwd=root, env=env, capture_output=True, text=True, check=True).stdout
+    commands = {line.split(" --run-dir ")[1]: line.split(" --run-dir ")[0].split()
+                for line in printed.splitlines()}
+    modules = {m.__name__ + ".py": m for m in (rpo_kan, rpo_mlp, rpo_sinekan, rpo_trukan)}
+    for cell in cells:
+        script, *argv = commands[str(cell.relative_to(root))]
+        module = modules[script]
+        cfg = common.parse_args(module.Config, argv, "", module.PRESETS)[0].resolved()
+        saved = json.loads((cell / "config.json").read_text())
+        for field in dataclasses.fields(cfg):  # the flags it recorded (older runs lack newer ones)
+            if field.name in saved and field.name not in common.DERIVED_KEYS | {"run_dir"}:
+                assert saved[field.name] == getattr(cfg, field.name), (str(cell), field.name)
+    assert len(cells) > 80
+
+
 def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_runs(capsys):
     root = Path(common.__file__).parent
     sys.path.insert(0, str(root / "scripts"))
