@@ -388,20 +388,48 @@ def test_every_committed_ablation_cell_ran_with_the_flags_ablation_sh_gives_it()
     cells = sorted((root / "results" / "ablation").glob("*/*"))
     env = {**os.environ, "DRY_RUN": "1", "MODELS": "mlp trukan-fixed trukan-learnable kan sinekan",
            "TASKS": "PointMass CartpoleSwingup WalkerWalk"}
-    printed = subprocess.run(["bash", "scripts/ablation.sh", *sorted({c.parent.name for c in cells})],
-                             cwd=root, env=env, capture_output=True, text=True, check=True).stdout
+    settings = sorted({cell.parent.name for cell in cells})
+    printed = subprocess.run(["bash", "scripts/ablation.sh", *settings], cwd=root, env=env,
+                             capture_output=True, text=True, check=True).stdout
     commands = {line.split(" --run-dir ")[1]: line.split(" --run-dir ")[0].split()
                 for line in printed.splitlines()}
     modules = {m.__name__ + ".py": m for m in (rpo_kan, rpo_mlp, rpo_sinekan, rpo_trukan)}
     for cell in cells:
         script, *argv = commands[str(cell.relative_to(root))]
-        module = modules[script]
-        cfg = common.parse_args(module.Config, argv, "", module.PRESETS)[0].resolved()
-        saved = json.loads((cell / "config.json").read_text())
-        for field in dataclasses.fields(cfg):  # the flags it recorded (older runs lack newer ones)
-            if field.name in saved and field.name not in common.DERIVED_KEYS | {"run_dir"}:
-                assert saved[field.name] == getattr(cfg, field.name), (str(cell), field.name)
+        _assert_ran_with(cell, modules[script], argv)
     assert len(cells) > 80
+
+
+def _assert_ran_with(cell, module, argv):
+    """cell's config.json holds the flags that argv gives module (older runs lack newer flags)."""
+    cfg = common.parse_args(module.Config, argv, "", module.PRESETS)[0].resolved()
+    saved = json.loads((cell / "config.json").read_text())
+    for field in dataclasses.fields(cfg):
+        if field.name in saved and field.name not in common.DERIVED_KEYS | {"run_dir"}:
+            assert saved[field.name] == getattr(cfg, field.name), (str(cell), field.name)
+
+
+def test_every_committed_cpu_grid_cell_ran_at_its_presets_flags():
+    import rpo_kan
+    import rpo_mlp
+    import rpo_sinekan
+    import rpo_trukan
+
+    root = Path(common.__file__).parent
+    size = ["--perturb", "update", "--num-seeds", "3", "--num-envs", "64", "--num-eval-envs", "16",
+            "--total-steps", "307200", "--eval-every", "61440"]  # the Makefile's CPU_RPO
+    models = {"trukan-learnable": (rpo_trukan, ["--learnable-knots"]),
+              "trukan-fixed": (rpo_trukan, []), "kan": (rpo_kan, []), "sinekan": (rpo_sinekan, []),
+              "mlp": (rpo_mlp, [])}
+    cells = 0
+    for grid, preset in (("cpu", "paper"), ("cpu-brax", "brax"), ("cpu-tuned", "tuned")):
+        for cell in sorted((root / "results" / grid).glob("[!b]*")):  # not brax_ppo-*
+            model = next(name for name in models if cell.name.startswith(name + "-"))
+            module, flags = models[model]
+            task = cell.name[len(model) + 1:]
+            _assert_ran_with(cell, module, ["--task", task, "--preset", preset, *size, *flags])
+            cells += 1
+    assert cells == 5 * 3 + 3 + 4 * 3  # the paper grid, the MLP at brax, the KANs at tuned
 
 
 def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_runs(capsys):
