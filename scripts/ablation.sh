@@ -69,7 +69,7 @@ for setting in "${@:-${!FLAGS[@]}}"; do
   for task in $TASKS; do for model in $MODELS; do
     dir=results/ablation/$setting/$model-$task flags=${FLAGS[$setting]}
     if [[ $model == trukan-* && " ${REFERENCE_INIT[*]} " == *" $setting "* ]]; then
-      flags+=" --coef-init reference --head-scale 1"; fi
+      flags+=" ${FLAGS[tuned-reference-init]#--preset tuned }"; fi
     if [ -n "${DRY_RUN:-}" ]; then echo "${FILE[$model]} --task $task $SIZE $flags --run-dir $dir"; continue; fi
     if grep -qs "\"env_steps\": $STEPS," "$dir/metrics.jsonl"; then echo "$dir: finished"
     elif [ -f "$dir/checkpoint.npz" ]; then $PY ${FILE[$model]%% *} --resume "$dir"

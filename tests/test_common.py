@@ -15,6 +15,10 @@ import pytest
 
 import analyze
 import common
+import rpo_kan
+import rpo_mlp
+import rpo_sinekan
+import rpo_trukan
 
 
 def test_env_outputs_have_the_documented_shapes_and_dtypes(cartpole):
@@ -379,11 +383,6 @@ def test_the_results_page_shows_the_table_of_the_committed_cpu_grid():
 def test_every_committed_ablation_cell_ran_with_the_flags_ablation_sh_gives_it():
     # config.json's flags against the command scripts/ablation.sh prints for that cell now: a
     # preset or setting changed without its cells' book-keeping fails here (see tuning.md)
-    import rpo_kan
-    import rpo_mlp
-    import rpo_sinekan
-    import rpo_trukan
-
     root = Path(common.__file__).parent
     cells = sorted((root / "results" / "ablation").glob("*/*"))
     env = {**os.environ, "DRY_RUN": "1", "MODELS": "mlp trukan-fixed trukan-learnable kan sinekan",
@@ -410,11 +409,6 @@ def _assert_ran_with(cell, module, argv):
 
 
 def test_every_committed_cpu_grid_cell_ran_at_its_presets_flags():
-    import rpo_kan
-    import rpo_mlp
-    import rpo_sinekan
-    import rpo_trukan
-
     root = Path(common.__file__).parent
     size = ["--perturb", "update", "--num-seeds", "3", "--num-envs", "64", "--num-eval-envs", "16",
             "--total-steps", "307200", "--eval-every", "61440"]  # the Makefile's CPU_RPO
