@@ -82,6 +82,8 @@ class Config:
     max_grad_norm: float = _flag(0.5, "global gradient-norm clip (0 disables)")
     min_std: float = _flag(1e-3, "policy std = min_std + (max_std - min_std) sigmoid(raw)")
     max_std: float = _flag(1.0, "upper bound of the policy std (actions live in [-1, 1])")
+    squash: str = _flag("clip", "a Gaussian sample u as the action: clip(u, -1, 1) (CleanRL) or "
+                        "tanh(u) (Brax PPO; the entropy bonus is tanh(u)'s)", choices=("clip", "tanh"))
     episode_length: int = _flag(common.EPISODE_LENGTH, "time limit (truncation, bootstrapped)")
     impl: str = _flag("jax", "MJX implementation: jax (pure MJX, the paper's) or warp "
                              "(needs warp-lang and a GPU)", choices=("jax", "warp"))
@@ -288,7 +290,7 @@ def choose_hidden(obs_size: int, action_size: int, cfg: Config) -> int:
 
 
 def policy_mean_std(actor: dict, obs: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
-    # A bounded std: actions are clipped to [-1, 1], so a wider Gaussian costs the policy nothing
+    # A bounded std: clipped actions (--squash clip), so a wider Gaussian costs the policy nothing
     # while the entropy bonus pays for it, and an unbounded one grows without end (mean log-std
     # ~12 after 27M HumanoidWalk steps with softplus); it also keeps exp of a KAN output away.
     mean, raw_std = jnp.split(apply_network(actor, obs, cfg), 2, axis=-1)
@@ -304,8 +306,18 @@ def gaussian_log_prob(x: jax.Array, mean: jax.Array, std: jax.Array) -> jax.Arra
     return (-0.5 * z ** 2 - jnp.log(std) - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
 
 
-def gaussian_entropy(std: jax.Array) -> jax.Array:
-    return (0.5 + 0.5 * jnp.log(2 * jnp.pi) + jnp.log(std)).sum(-1)
+def to_action(u: jax.Array, cfg: Config) -> jax.Array:  # a sample or the mean, into [-1, 1]
+    return jnp.tanh(u) if cfg.squash == "tanh" else jnp.clip(u, -1.0, 1.0)
+
+
+def policy_entropy(mean: jax.Array, std: jax.Array, key: jax.Array, cfg: Config) -> jax.Array:
+    """The Gaussian's entropy; with --squash tanh, tanh(u)'s by Brax PPO's one-sample estimate:
+    plus log |d tanh(u) / du| = 2 (log 2 - u - softplus(-2u)) at a u ~ N(mean, std)."""
+    entropy = 0.5 + 0.5 * jnp.log(2 * jnp.pi) + jnp.log(std)
+    if cfg.squash == "tanh":
+        u = mean + std * jax.random.normal(key, mean.shape)
+        entropy = entropy + 2 * (jnp.log(2.0) - u - jax.nn.softplus(-2 * u))
+    return entropy.sum(-1)
 
 
 def rpo_noise(key: jax.Array, shape: tuple, zeta: float) -> jax.Array:
@@ -352,7 +364,7 @@ def clipped_value_loss(values, values_old, returns, clip_eps):
 
 class Batch(NamedTuple):
     obs: jax.Array  # (..., obs) normalised with the rollout's statistics
-    action: jax.Array  # (..., act) raw sample, before clipping to the action range
+    action: jax.Array  # (..., act) raw sample u, before to_action
     logp_old: jax.Array  # log-prob of action under the rollout's unperturbed N(mu, sigma)
     value_old: jax.Array
     advantage: jax.Array
@@ -371,7 +383,7 @@ def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config):
     value = value_fn(params["critic"], batch.obs, cfg)
     v_loss = (clipped_value_loss(value, batch.value_old, batch.ret, cfg.clip_eps) if cfg.clip_value
               else 0.5 * ((value - batch.ret) ** 2).mean())
-    entropy = gaussian_entropy(std).mean()
+    entropy = policy_entropy(mean, std, jax.random.fold_in(key, 1), cfg).mean()
     loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
     metrics = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy,
                "approx_kl": approx_kl, "clip_fraction": clip_fraction}
@@ -492,7 +504,7 @@ def make_train(cfg: Config) -> Trainer:
         noise_key, sample_key = jax.random.split(key)
         shift = rpo_noise(noise_key, mean.shape, cfg.zeta) if cfg.perturb == "rollout" else 0.0
         action = mean + shift + std * jax.random.normal(sample_key, mean.shape)
-        env_state, out = env.step(runner.env_state, jnp.clip(action, -1.0, 1.0))
+        env_state, out = env.step(runner.env_state, to_action(action, cfg))
         transition = Transition(runner.obs, action, gaussian_log_prob(action, mean, std),
                                 value_fn(runner.params["critic"], obs, cfg), out)
         return runner._replace(env_state=env_state, obs=out.obs), transition
@@ -579,7 +591,7 @@ def make_train(cfg: Config) -> Trainer:
     def deterministic_policy(policy, obs, _key):
         actor, stats = policy
         mean, _ = policy_mean_std(actor, common.normalize_obs(stats, obs), cfg)
-        return jnp.clip(mean, -1.0, 1.0)
+        return to_action(mean, cfg)
 
     evaluate_policy = common.make_evaluator(eval_env, deterministic_policy)
 

@@ -171,7 +171,7 @@ def test_parameter_counts_fit_the_paper_budgets(module):
 
 
 CORE = ["network_sizes", "choose_hidden", "policy_mean_std", "value_fn", "gaussian_log_prob",
-        "gaussian_entropy", "rpo_noise", "gae_advantages", "clipped_policy_loss",
+        "to_action", "policy_entropy", "rpo_noise", "gae_advantages", "clipped_policy_loss",
         "clipped_value_loss", "Batch", "rpo_loss", "AdamState", "adamw_init", "adamw_update",
         "param_groups", "clip_by_global_norm", "RunnerState", "Transition", "Trainer",
         "make_train", "validate", "main"]

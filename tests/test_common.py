@@ -400,12 +400,17 @@ def test_every_committed_ablation_cell_ran_with_the_flags_ablation_sh_gives_it()
 
 
 def _assert_ran_with(cell, module, argv):
-    """cell's config.json holds the flags that argv gives module (older runs lack newer flags)."""
+    """cell's config.json holds the flags that argv gives module. A flag newer than the run is
+    missing from it and counts at its default, which keeps the behaviour from before the flag."""
     cfg = common.parse_args(module.Config, argv, "", module.PRESETS)[0].resolved()
     saved = json.loads((cell / "config.json").read_text())
+    if module is rpo_trukan and "norm" not in saved:  # --norm replaced two booleans
+        saved["norm"] = ("none" if not saved["layer_norm"] else
+                         "layernorm" if saved.get("input_layer_norm", True) else "layernorm-hidden")
     for field in dataclasses.fields(cfg):
-        if field.name in saved and field.name not in common.DERIVED_KEYS | {"run_dir"}:
-            assert saved[field.name] == getattr(cfg, field.name), (str(cell), field.name)
+        if field.name not in common.DERIVED_KEYS | {"run_dir"}:
+            assert saved.get(field.name, field.default) == getattr(cfg, field.name), (
+                str(cell), field.name)
 
 
 def test_every_committed_cpu_grid_cell_ran_at_its_presets_flags():

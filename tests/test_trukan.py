@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from scipy import integrate, stats
 from scipy.interpolate import make_lsq_spline
 
 import common
@@ -307,6 +308,33 @@ def test_no_clip_value_is_the_plain_squared_error_in_the_rpo_loss():
     np.testing.assert_allclose(losses[False], 0.25, rtol=1e-6)
 
 
+def test_squash_tanh_entropy_estimates_the_entropy_of_tanh_u():
+    # Brax PPO's one-sample estimate, averaged over many samples, against the entropy of
+    # y = tanh(u), u ~ N(mu, sigma), by quadrature of its density N(atanh y; mu, sigma) / (1 - y^2)
+    def tanh_entropy(mu, sigma):
+        def integrand(y):
+            density = stats.norm.pdf(np.arctanh(y), mu, sigma) / (1 - y * y)
+            return -density * np.log(density) if density > 0 else 0.0
+        return integrate.quad(integrand, -1 + 1e-12, 1 - 1e-12, limit=200)[0]
+
+    cfg = dataclasses.replace(CFG, squash="tanh")
+    mean, std = jnp.array([[0.3, -1.5]]), jnp.array([[0.5, 1.0]])
+    keys = jax.random.split(jax.random.PRNGKey(0), 1_000_000)
+    estimates = jax.vmap(lambda key: R.policy_entropy(mean, std, key, cfg))(keys)
+    np.testing.assert_allclose(estimates.mean(), tanh_entropy(0.3, 0.5) + tanh_entropy(-1.5, 1.0),
+                               atol=6e-3)  # 4 standard errors of the mean (1.6e-3)
+    gaussian = 1 + np.log(2 * np.pi) + np.log(0.5)  # two dims: 2 (0.5 + 0.5 log 2 pi) + log sigmas
+    assert abs(float(estimates.mean()) - gaussian) > 0.3  # the squash is what the test sees
+    np.testing.assert_allclose(R.policy_entropy(mean, std, keys[0], CFG), [gaussian], rtol=1e-6)
+
+
+def test_to_action_clips_by_default_and_squashes_with_squash_tanh():
+    u = jnp.array([-3.0, -0.5, 0.0, 0.5, 3.0])
+    np.testing.assert_allclose(R.to_action(u, CFG), [-1.0, -0.5, 0.0, 0.5, 1.0])
+    np.testing.assert_allclose(R.to_action(u, dataclasses.replace(CFG, squash="tanh")), np.tanh(u),
+                               rtol=1e-6)
+
+
 def test_obs_stats_merge_matches_numpy_mean_and_variance():
     rng = np.random.default_rng(9)
     chunks = [rng.normal(3.0, 2.0, (n, 4)).astype(np.float32) for n in (5, 17, 40)]
@@ -353,9 +381,11 @@ ROLLOUT = R.Config(task="CartpoleSwingup", num_envs=8, num_eval_envs=2, unroll_l
 def rollout_trainer(request):
     """(trainer, jitted collect, runner after one warm-up collect, so the obs statistics
     are not the identity)."""
-    # update mode also scales the rewards (--reward-scale), which the bootstrap test checks
-    scale = {"rollout": 1.0, "update": 10.0}[request.param]
-    trainer = R.make_train(dataclasses.replace(ROLLOUT, perturb=request.param, reward_scale=scale))
+    # update mode also scales the rewards (--reward-scale) and squashes the actions (--squash
+    # tanh), which the bootstrap test's replay checks
+    scale, squash = {"rollout": (1.0, "clip"), "update": (10.0, "tanh")}[request.param]
+    trainer = R.make_train(dataclasses.replace(ROLLOUT, perturb=request.param, reward_scale=scale,
+                                               squash=squash))
     collect = jax.jit(trainer.collect)
     runner, _, _ = collect(jax.jit(trainer.init)(jax.random.PRNGKey(0)))  # eager MJX: minutes
     assert float(runner.obs_stats.count) == 64
@@ -429,12 +459,15 @@ def test_a_truncated_step_bootstraps_from_the_final_obs_not_the_reset_obs(rollou
     _, batch, _ = collect(runner)
     T, N = cfg.unroll_length, cfg.num_envs
     actions = np.asarray(batch.action).reshape(T, N, -1)
-    # Replay the rollout's env steps (deterministic given state and action).
+    # Replay the rollout's env steps (deterministic given state and action) with the actions
+    # that --squash makes of the stored samples.
     step = jax.jit(env.step)
     state, outs = jax.jit(env.refill)(runner.env_state), []  # as collect: fresh starts
     for t in range(T):
-        state, out = step(state, jnp.clip(actions[t], -1.0, 1.0))
+        state, out = step(state, R.to_action(actions[t], cfg))
         outs.append(jax.device_get(out))
+    other = dataclasses.replace(cfg, squash={"clip": "tanh", "tanh": "clip"}[cfg.squash])
+    assert np.abs(R.to_action(actions, cfg) - R.to_action(actions, other)).max() > 1e-2
     value = lambda obs: np.asarray(R.value_fn(critic, common.normalize_obs(runner.obs_stats, obs), cfg))  # noqa: E731
     reward = cfg.reward_scale * np.stack([o.reward for o in outs])
     truncated = np.stack([o.truncated for o in outs])
