@@ -1,8 +1,8 @@
 """KAN-RPO: Robust Policy Optimization with B-spline KAN (efficient-kan) actor and critic.
 
-One self-contained file (CleanRL style): config -> network -> RPO core -> make_train -> main.
-From common.py come only the env, the evaluator and the host-side run harness (CLI, the
-eval/checkpoint/log loop, resume, sharding). The rpo_*.py files differ only in their network.
+One self-contained file (CleanRL style): config -> network -> RPO core -> make_train -> main;
+common.py gives the env, the evaluator and the run harness. The rpo_*.py files differ only in
+their network.
 
     python rpo_kan.py --task walk
 """
@@ -25,10 +25,10 @@ TASK_DEFAULTS = {"stand": {"zeta": 0.001, "ent_coef": 3e-3, "learning_rate": 2e-
                  "walk": {"zeta": 0.1, "ent_coef": 2e-3, "learning_rate": 1e-3},
                  "run": {"zeta": 0.2, "ent_coef": 2e-3, "learning_rate": 1e-3}}
 
-# --preset NAME sets these flags together, an explicit flag wins (docs/tuning.md measured
-# them). paper: the defaults below. brax: Playground's Brax PPO for DM Control in this core's
-# flags (the parity check), with its minibatch (num_envs / 2 x 30) and 16 epochs, so as many
-# gradient steps per env step. tuned: what the ablation found best for the KAN models.
+# --preset NAME sets these flags together, an explicit flag wins (docs/tuning.md). paper: the
+# defaults below. brax: Playground's Brax PPO for DM Control in this core's flags (the parity
+# check), minibatch num_envs / 2 x 30 and 16 epochs: as many gradient steps per env step.
+# tuned: what the ablation found best for the KAN models.
 BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate": 1,
         "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0, "learning_rate": 1e-3,
         "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
@@ -71,9 +71,9 @@ class Config:
     ent_coef: float | None = _flag(None, "entropy bonus (task default 3e-3/2e-3/2e-3)")
     zeta: float | None = _flag(None, "RPO perturbation z ~ U(-zeta, zeta) (task default "
                                      "0.001/0.1/0.2)")
-    perturb: str = _flag("rollout", "rollout: the paper's Algorithm 1, actions from "
-                         "N(mu+z, sigma), loss on N(mu, sigma); update: RPO/CleanRL, a fresh z "
-                         "added to mu in every loss evaluation", choices=("rollout", "update"))
+    perturb: str = _flag("rollout", "rollout: the paper's Algorithm 1, actions from N(mu+z, "
+                         "sigma), loss on N(mu, sigma); update: RPO/CleanRL, mu + a fresh z in "
+                         "every loss", choices=("rollout", "update"))
     learning_rate: float | None = _flag(None, "AdamW learning rate (task default 2e-5/1e-3/1e-3)")
     adam_b1: float = _flag(0.9, "AdamW beta1")
     adam_b2: float = _flag(0.99, "AdamW beta2")
@@ -83,7 +83,7 @@ class Config:
     min_std: float = _flag(1e-3, "policy std = min_std + (max_std - min_std) sigmoid(raw)")
     max_std: float = _flag(1.0, "upper bound of the policy std (actions live in [-1, 1])")
     squash: str = _flag("clip", "a Gaussian sample u as the action: clip(u, -1, 1) (CleanRL) or "
-                        "tanh(u) (Brax PPO; the entropy bonus is tanh(u)'s)", choices=("clip", "tanh"))
+                        "tanh(u) (Brax PPO; entropy bonus of tanh(u))", choices=("clip", "tanh"))
     episode_length: int = _flag(common.EPISODE_LENGTH, "time limit (truncation, bootstrapped)")
     impl: str = _flag("jax", "MJX implementation: jax (pure MJX, the paper's) or warp "
                              "(needs warp-lang and a GPU)", choices=("jax", "warp"))
@@ -112,12 +112,6 @@ class Config:
     @property
     def iterations_per_chunk(self) -> int:
         return max(1, round(self.eval_every / self.batch_size))
-
-
-def validate(cfg: Config) -> None:
-    """Raise ValueError with one clear sentence for a configuration that cannot run."""
-    common.validate_flags(cfg)  # the flags every rpo file shares
-    validate_network(cfg)
 
 
 # === Network: B-spline KAN (efficient-kan formulation) =======================================
@@ -228,8 +222,7 @@ def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: 
 
 def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
     """x (..., in) -> (..., out) through the three layers."""
-    lead = x.shape[:-1]
-    h = x.reshape(-1, x.shape[-1])
+    lead, h = x.shape[:-1], x.reshape(-1, x.shape[-1])
     for i in range(3):
         h = apply_layer(params[f"layer{i}"], h, cfg)
     return h.reshape(lead + h.shape[-1:])
@@ -239,8 +232,7 @@ def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
 
 def network_sizes(obs_size: int, action_size: int, hidden: int, cfg: Config,
                   knots: bool = True) -> tuple[int, int]:
-    """(policy, value) parameter counts at this hidden width, from the real init's shapes;
-    knots=False leaves out the KNOT_LEAVES."""
+    """(policy, value) parameter counts from the init's shapes; knots=False: no KNOT_LEAVES."""
     key = jax.random.PRNGKey(0)
     actor = jax.eval_shape(lambda: init_network(key, obs_size, 2 * action_size, hidden, cfg))
     critic = jax.eval_shape(lambda: init_network(key, obs_size, 1, hidden, cfg))
@@ -257,9 +249,8 @@ def choose_hidden(obs_size: int, action_size: int, cfg: Config) -> int:
 
 
 def policy_mean_std(actor: dict, obs: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
-    # A bounded std: clipped actions (--squash clip), so a wider Gaussian costs the policy nothing
-    # while the entropy bonus pays for it, and an unbounded one grows without end (mean log-std
-    # ~12 after 27M HumanoidWalk steps with softplus); it also keeps exp of a KAN output away.
+    # A bounded std: with clipped actions a wider Gaussian costs the policy nothing while the
+    # entropy bonus pays for it (unbounded: mean log-std ~12 after 27M HumanoidWalk steps).
     mean, raw_std = jnp.split(apply_network(actor, obs, cfg), 2, axis=-1)
     return mean, cfg.min_std + (cfg.max_std - cfg.min_std) * jax.nn.sigmoid(raw_std)
 
@@ -278,8 +269,7 @@ def to_action(u: jax.Array, cfg: Config) -> jax.Array:  # a sample or the mean, 
 
 
 def policy_entropy(mean: jax.Array, std: jax.Array, key: jax.Array, cfg: Config) -> jax.Array:
-    """The Gaussian's entropy; with --squash tanh, tanh(u)'s by Brax PPO's one-sample estimate:
-    plus log |d tanh(u) / du| = 2 (log 2 - u - softplus(-2u)) at a u ~ N(mean, std)."""
+    """The Gaussian's entropy; --squash tanh adds log |tanh'(u)| at u ~ N(mean, std) (Brax)."""
     entropy = 0.5 + 0.5 * jnp.log(2 * jnp.pi) + jnp.log(std)
     if cfg.squash == "tanh":
         u = mean + std * jax.random.normal(key, mean.shape)
@@ -376,8 +366,7 @@ def adamw_update(grads, state: AdamState, params, learning_rates, decay_mask, cf
                                 state.mu, grads)
     nu = jax.tree_util.tree_map(lambda v, g: cfg.adam_b2 * v + (1 - cfg.adam_b2) * g * g,
                                 state.nu, grads)
-    mu_correction = 1 - cfg.adam_b1 ** count
-    nu_correction = 1 - cfg.adam_b2 ** count
+    mu_correction, nu_correction = 1 - cfg.adam_b1 ** count, 1 - cfg.adam_b2 ** count
 
     def step(p, m, v, lr, decay):
         update = (m / mu_correction) / (jnp.sqrt(v / nu_correction) + cfg.adam_eps)
@@ -446,7 +435,8 @@ class Trainer(NamedTuple):
 
 def make_train(cfg: Config) -> Trainer:
     """Wire the core into scans: train_chunk runs iterations_per_chunk x (rollout, GAE, update)."""
-    validate(cfg)
+    common.validate_flags(cfg)  # ValueError, one sentence, for a configuration that cannot run
+    validate_network(cfg)
     cfg = cfg.resolved()
     env = common.make_env(cfg.task, cfg.num_envs, cfg.impl, cfg.episode_length, cfg.unroll_length)
     eval_env = common.make_env(cfg.task, cfg.num_eval_envs, cfg.impl, cfg.episode_length)
@@ -529,10 +519,9 @@ def make_train(cfg: Config) -> Trainer:
         batch = Batch(obs, traj.action, traj.logp, traj.value, advantages, returns)
         batch = jax.tree_util.tree_map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
         finished = out.episode_length > 0
-        metrics = {
-            "explained_variance": 1 - jnp.var(returns - traj.value) / (jnp.var(returns) + 1e-8),
-            "episodes": finished.sum(),
-            "episode_return_sum": jnp.where(finished, out.episode_return, 0.0).sum()}
+        explained = 1 - jnp.var(returns - traj.value) / (jnp.var(returns) + 1e-8)
+        metrics = {"explained_variance": explained, "episodes": finished.sum(),
+                   "episode_return_sum": jnp.where(finished, out.episode_return, 0.0).sum()}
         runner = runner._replace(key=key, obs_stats=common.update_obs_stats(stats, traj.obs))
         return runner, batch, metrics
 

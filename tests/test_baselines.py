@@ -174,7 +174,7 @@ CORE = ["network_sizes", "choose_hidden", "policy_mean_std", "value_fn", "gaussi
         "to_action", "policy_entropy", "rpo_noise", "gae_advantages", "clipped_policy_loss",
         "clipped_value_loss", "Batch", "rpo_loss", "AdamState", "adamw_init", "adamw_update",
         "param_groups", "clip_by_global_norm", "RunnerState", "Transition", "Trainer",
-        "make_train", "validate", "main"]
+        "make_train", "main"]
 
 
 @pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan, rpo_mlp])
@@ -184,6 +184,14 @@ def test_rpo_core_source_is_identical_to_rpo_trukan(module):
             getattr(rpo_trukan, name)), name
     assert module.TASK_DEFAULTS == rpo_trukan.TASK_DEFAULTS
     assert module.CORE_PRESETS == rpo_trukan.CORE_PRESETS  # the same core presets in every file
+
+
+@pytest.mark.parametrize("module", [rpo_trukan, rpo_kan, rpo_sinekan, rpo_mlp])
+def test_every_rpo_file_stays_within_600_lines(module):
+    # One file a reader takes in whole (issue 15); a core change lands in all four, so it is
+    # the longest network's file that goes over first.
+    lines = inspect.getsource(module).count("\n")
+    assert lines <= 600, f"{module.__name__}.py has {lines} lines"
 
 
 def _shared_flags(module):
