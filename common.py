@@ -11,6 +11,7 @@ finished runs (plot, table, edges, video) are analyze.py, which imports this fil
 from __future__ import annotations
 
 import argparse
+import ctypes.util
 import dataclasses
 import functools
 import json
@@ -28,15 +29,9 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def gl_backend() -> str:
-    """MuJoCo's headless OpenGL: EGL (the NVIDIA driver's on a GPU machine, Mesa's software
-    llvmpipe on a CPU one), or OSMesa where no libEGL is installed."""
-    import ctypes.util
-
-    return "egl" if ctypes.util.find_library("EGL") else "osmesa"
-
-
-os.environ.setdefault("MUJOCO_GL", gl_backend())  # read once, when mujoco is first imported
+# MuJoCo's headless OpenGL, read once when mujoco is first imported: EGL (the NVIDIA driver's on
+# a GPU machine, Mesa's software llvmpipe on a CPU one), or OSMesa where no libEGL is installed.
+os.environ.setdefault("MUJOCO_GL", "egl" if ctypes.util.find_library("EGL") else "osmesa")
 
 # === Env =====================================================================================
 
@@ -44,17 +39,13 @@ HUMANOID_TASKS = {"stand": "HumanoidStand", "walk": "HumanoidWalk", "run": "Huma
 EPISODE_LENGTH = 1000
 
 
-def dm_control_names() -> tuple[str, ...]:
-    from mujoco_playground import registry
-
-    return tuple(registry.dm_control_suite.ALL_ENVS)
-
-
 def resolve_task(task: str) -> str:
     """Map `stand`/`walk`/`run` or any playground DM Control Suite name to its env name."""
+    from mujoco_playground import registry
+
     if task in HUMANOID_TASKS:
         return HUMANOID_TASKS[task]
-    names = dm_control_names()
+    names = tuple(registry.dm_control_suite.ALL_ENVS)
     if task in names:
         return task
     valid = ", ".join(list(HUMANOID_TASKS) + list(names))
@@ -84,14 +75,13 @@ class StepResult(NamedTuple):
 class VecEnv:
     """N playground envs stepped together with auto-reset and an episode time limit.
 
-    Playground's DM Control envs never terminate except on NaN physics, so every episode
-    normally ends by truncation at `episode_length` steps. A finished env restarts from a fresh
-    `env.reset` with its own key, taken from a pool of pool_size fresh starts: the k-th env to
-    finish since the last `refill` takes the pool's k-th entry. So resets cost pool_size
-    `env.reset`s per refill (the trainer refills once per rollout), not a batched reset of all
-    N envs on every step where any env finishes; some DM Control resets step the physics
-    hundreds of times. If more envs finish between refills than the pool holds, the later
-    ones reuse its starts in order (make_env sizes it at twice the expected finishes plus 8).
+    Playground's DM Control envs terminate only on NaN physics, so episodes normally end by
+    truncation at `episode_length` steps. The k-th env to finish since the last `refill` (the
+    trainer refills once per rollout) restarts from entry k of a pool of pool_size fresh
+    `env.reset`s, each with its own key; more finishers reuse the pool in order (make_env sizes
+    it at twice the expected finishes plus 8). So resets cost pool_size `env.reset`s per refill,
+    not a batched reset of all N envs at every step where one finishes (some DM Control resets
+    step the physics hundreds of times).
     """
 
     name: str
@@ -144,24 +134,13 @@ class VecEnv:
         slot = (state.used + jnp.cumsum(done) - 1) % self.pool_size  # k-th finished: entry k
         fresh = jax.tree_util.tree_map(lambda pool: pool[slot], state.pool)
         inner = _where_tree(done, fresh, inner)
-        new_state = EnvState(
-            inner=inner,
-            t=jnp.where(done, 0, t),
-            episode_return=jnp.where(done, 0.0, episode_return),
-            key=state.key,
-            pool=state.pool,
-            used=state.used + done.sum(),
-        )
-        result = StepResult(
-            obs=_finite(inner.obs),
-            reward=reward,
-            terminated=terminated,
-            truncated=truncated,
-            final_obs=final_obs,
-            episode_return=jnp.where(done, episode_return, 0.0),
-            episode_length=jnp.where(done, t, 0),
-        )
-        return new_state, result
+        new_state = state._replace(inner=inner, t=jnp.where(done, 0, t),
+                                   episode_return=jnp.where(done, 0.0, episode_return),
+                                   used=state.used + done.sum())
+        return new_state, StepResult(
+            obs=_finite(inner.obs), reward=reward, terminated=terminated, truncated=truncated,
+            final_obs=final_obs, episode_return=jnp.where(done, episode_return, 0.0),
+            episode_length=jnp.where(done, t, 0))
 
     def fresh_states(self, key: jax.Array, count: int) -> Any:
         """count fresh env.resets, each with its own key."""
@@ -177,11 +156,9 @@ def fresh_start_pool_size(num_envs: int, refill_every: int, episode_length: int)
 
 def make_env(task: str, num_envs: int, impl: str = "jax",
              episode_length: int = EPISODE_LENGTH, refill_every: int = 1) -> VecEnv:
-    """The vectorised env for `task` (stand/walk/run or any playground DM Control name).
-
-    impl='jax' is pure MJX (the paper's); impl='warp' needs warp-lang and a GPU.
-    refill_every: the steps between the caller's `refill`s, which size the pool of fresh starts.
-    """
+    """The vectorised env for `task` (stand/walk/run or any playground DM Control name): impl
+    'jax' is pure MJX (the paper's), 'warp' needs warp-lang and a GPU; refill_every, the steps
+    between the caller's `refill`s, sizes the pool of fresh starts."""
     from mujoco_playground import registry
 
     if num_envs <= 0:
@@ -258,10 +235,8 @@ def normalize_obs(stats: ObsStats, obs: jax.Array) -> jax.Array:
 def scale_rewards(stats: ObsStats, discounted: jax.Array, rewards: jax.Array,
                   done: jax.Array, gamma: float):
     """CleanRL's NormalizeReward on a (T, N) rollout: rewards / std of the discounted return.
-
     discounted (N,) carries each env's running discounted return across rollouts (restarted
-    where an episode ends); returns (stats, discounted, scaled rewards).
-    """
+    where an episode ends); returns (stats, discounted, scaled rewards)."""
     def accumulate(running, step):
         reward, cut = step
         running = gamma * running + reward
@@ -308,14 +283,10 @@ def make_evaluator(env: VecEnv, policy_fn: PolicyFn) -> Callable[[Any, jax.Array
         step_keys = jax.random.split(key, env.episode_length)
         (_, _, totals, lengths), (obs, qpos) = jax.lax.scan(
             step, (inner, alive, totals, lengths), step_keys)
-        return {
-            "episode": {"obs": obs, "qpos": qpos, "length": lengths[0]},
-            "eval_return_mean": totals.mean(),
-            "eval_return_std": totals.std(),
-            "eval_return_min": totals.min(),
-            "eval_return_max": totals.max(),
-            "eval_length_mean": lengths.mean(),
-        }
+        return {"episode": {"obs": obs, "qpos": qpos, "length": lengths[0]},
+                "eval_return_mean": totals.mean(), "eval_return_std": totals.std(),
+                "eval_return_min": totals.min(), "eval_return_max": totals.max(),
+                "eval_length_mean": lengths.mean()}
 
     return jax.jit(evaluate)
 
@@ -387,10 +358,8 @@ class Progress:
     """Console lines with percent done, env steps per seed, steps/s, ETA and eval return."""
 
     def __init__(self, total_steps: int, start_step: int = 0, num_seeds: int = 1):
-        self.total_steps = total_steps  # per seed, as every step count here
-        self.start_step = start_step
-        self.num_seeds = num_seeds
-        self.start_time = time.time()
+        self.total_steps, self.start_step = total_steps, start_step  # per seed, as every count here
+        self.num_seeds, self.start_time = num_seeds, time.time()
 
     def line(self, env_steps: int, records: list[dict]) -> str:
         """records: one eval record per seed. With one seed the ± is the spread of its
@@ -425,12 +394,9 @@ def format_seconds(seconds: float) -> str:
 # === Several hosts ===========================================================================
 
 def init_distributed() -> None:
-    """Join a multi-host run: `jax.distributed.initialize()` (the --distributed flag).
-
-    On SLURM, Open MPI, Kubernetes or Cloud TPU the cluster is detected; by hand, set
-    JAX_COORDINATOR_ADDRESS (host:port of process 0), JAX_NUM_PROCESSES and JAX_PROCESS_ID
-    on every host. CPU processes talk through gloo (the tests run two on one machine).
-    """
+    """Join a multi-host run (--distributed): on SLURM, Open MPI, Kubernetes or Cloud TPU the
+    cluster is detected; by hand, set JAX_COORDINATOR_ADDRESS (host:port of process 0),
+    JAX_NUM_PROCESSES and JAX_PROCESS_ID on every host. CPU processes talk through gloo."""
     count, index = os.environ.get("JAX_NUM_PROCESSES"), os.environ.get("JAX_PROCESS_ID")
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(num_processes=int(count) if count else None,
@@ -502,12 +468,9 @@ def with_resume_state(like: Any, state: Any) -> Any:
 
 
 def save_checkpoint(path: str | os.PathLike, tree: Any, meta: dict) -> None:
-    """Write a pytree of arrays plus a JSON-able dict to one .npz file, atomically.
-
-    MuJoCo states in the tree are written as their resume_state. The data go to a temporary
-    file in the same directory, are flushed to disk, and the file is renamed over `path`, so
-    a kill at any moment leaves the previous file intact.
-    """
+    """Write a pytree of arrays (MuJoCo states as their resume_state) plus a JSON-able dict to
+    one .npz file, atomically: a temporary file beside it, flushed to disk and renamed over
+    `path`, so a kill at any moment leaves the previous file intact."""
     path = Path(path)
     tree = resume_state(tree)
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
@@ -598,7 +561,6 @@ def report_error(err: Exception) -> int:
     """Every command's way out on bad input: one `error:` line on stderr, exit code 2."""
     print(f"error: {err}", file=sys.stderr)
     return 2
-
 
 
 def flag(default, help_text: str, **kwargs):
@@ -1040,8 +1002,7 @@ def seeds_text(seeds: int) -> str:
 
 def finish_axes(ax: Any, title: str, ylabel: str) -> None:
     ax.set_title(title, fontsize=10)
-    ax.set_xlabel("environment steps (millions)")
-    ax.set_ylabel(ylabel)
+    ax.set(xlabel="environment steps (millions)", ylabel=ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
 
@@ -1134,8 +1095,7 @@ def plot_edges(curves: dict, out: str | os.PathLike, title: str, top: int = 16) 
                   "evaluation episode (grey: inputs; red: knots, dotted: initial)", fontsize=9)
     ax = right.subplots()
     image = ax.imshow(importance.T, aspect="auto", cmap="viridis", interpolation="nearest")
-    ax.set_xlabel("observation index")
-    ax.set_ylabel("hidden unit")
+    ax.set(xlabel="observation index", ylabel="hidden unit")
     ax.set_title("edge importance (std of phi over the episode)", fontsize=9)
     right.colorbar(image, ax=ax)
     fig.savefig(out, dpi=100)
