@@ -41,10 +41,10 @@ EPISODE_LENGTH = 1000
 
 def resolve_task(task: str) -> str:
     """Map `stand`/`walk`/`run` or any playground DM Control Suite name to its env name."""
-    from mujoco_playground import registry
-
     if task in HUMANOID_TASKS:
         return HUMANOID_TASKS[task]
+    from mujoco_playground import registry  # only for the other names: a slow first import
+
     names = tuple(registry.dm_control_suite.ALL_ENVS)
     if task in names:
         return task
