@@ -447,6 +447,8 @@ def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_r
     assert analyze.results_table(tuned) in page  # the tuned grid's table, as analyze.py prints it
     mean_action = sorted(str(p) for p in (root / "results" / "brax-deterministic").iterdir())
     assert analyze.results_table(mean_action) in page  # Brax PPO evaluated by its mean action
+    brax_advantage = sorted(str(p) for p in (root / "results" / "brax-advantage").glob("mlp-*"))
+    assert analyze.results_table(brax_advantage) in page  # the MLP with Brax's advantages
     import seeds_table
 
     assert seeds_table.table() in page  # PointMass over six seeds
