@@ -55,6 +55,7 @@ declare -A FLAGS=(
   [tuned-reference-init]="--preset tuned --coef-init reference --head-scale 1"  # TruKAN only
   [tuned+kl]="--preset tuned --target-kl 0.05"  # CleanRL's early stop against the falls
   [tuned+lr3e-4]="--preset tuned --learning-rate 3e-4"  # smaller steps against the falls
+  [tuned+lr3e-3]="--preset tuned --learning-rate 3e-3"  # larger steps: SineKAN does worse at 3e-4
   [tuned+squash]="--preset tuned --squash tanh"
   [tuned-rewards]="--preset tuned --normalize-rewards --reward-scale 1 --clip-value"
   [tuned+zeta]="--preset tuned --zeta 0.1"  # RPO's perturbation at the walk task's zeta
