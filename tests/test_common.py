@@ -449,7 +449,8 @@ def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_r
     assert analyze.results_table(mean_action) in page  # Brax PPO evaluated by its mean action
     brax_advantage = sorted(str(p) for p in (root / "results" / "brax-advantage").glob("mlp-*"))
     assert analyze.results_table(brax_advantage) in page  # the MLP with Brax's advantages
-    assert analyze.results_table([str(root / "results" / "brax-init" / "mlp-PointMass")]) in page
+    for cell in ("mlp-PointMass", "mlp-PointMass-squash"):  # Brax's init, then its policy too
+        assert analyze.results_table([str(root / "results" / "brax-init" / cell)]) in page
     import seeds_table
 
     assert seeds_table.table() in page  # PointMass over six seeds
