@@ -118,10 +118,13 @@ class VecEnv:
                               used=jnp.zeros((), jnp.int32))
 
     def physics_step(self, inner: Any, action: jax.Array) -> tuple[Any, jax.Array, jax.Array]:
-        """(next states, reward, terminated) of every env, without any reset."""
+        """(next states, reward, terminated) of every env, without any reset. A NaN reward (NaN
+        physics, mujoco_playground #240) must not reach the critic: it is zeroed and the episode
+        ends there, as it does when the env flags NaN physics as done."""
         with _physics_precision():
-            inner = jax.vmap(self.env.step)(inner, action)
-        return (inner, *_reward_and_termination(inner))
+            inner = jax.vmap(_traced_once(self.env.step))(inner, action)
+        finite = jnp.isfinite(inner.reward)
+        return inner, jnp.where(finite, inner.reward, 0.0), (inner.done > 0) | ~finite
 
     def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
         inner, reward, terminated = self.physics_step(state.inner, action)
@@ -145,7 +148,7 @@ class VecEnv:
     def fresh_states(self, key: jax.Array, count: int) -> Any:
         """count fresh env.resets, each with its own key."""
         with _physics_precision():
-            return jax.vmap(self.env.reset)(jax.random.split(key, count))
+            return jax.vmap(_traced_once(self.env.reset))(jax.random.split(key, count))
 
 
 def fresh_start_pool_size(num_envs: int, refill_every: int, episode_length: int) -> int:
@@ -159,11 +162,20 @@ def make_env(task: str, num_envs: int, impl: str = "jax",
     """The vectorised env for `task` (stand/walk/run or any playground DM Control name): impl
     'jax' is pure MJX (the paper's), 'warp' needs warp-lang and a GPU; refill_every, the steps
     between the caller's `refill`s, sizes the pool of fresh starts."""
-    from mujoco_playground import registry
-
     if num_envs <= 0:
         raise ValueError(f"num_envs must be positive, got {num_envs}")
     name = resolve_task(task)
+    return VecEnv(name=name, env=_playground_env(name, impl), num_envs=num_envs,
+                  episode_length=episode_length,
+                  pool_size=fresh_start_pool_size(num_envs, refill_every, episode_length))
+
+
+@functools.cache
+def _playground_env(name: str, impl: str) -> Any:
+    """The playground env, loaded once per process: a run's training and evaluation VecEnvs
+    share it, and so the one trace of its reset and step (_traced_once)."""
+    from mujoco_playground import registry
+
     env = registry.load(name, config_overrides={"impl": impl})
     if jax.process_count() > 1:
         # mjx.put_model puts the model on jax.devices()[0], which on every process but 0 is
@@ -171,8 +183,16 @@ def make_env(task: str, num_envs: int, impl: str = "jax",
         from mujoco import mjx
 
         env._mjx_model = mjx.put_model(env.mj_model, impl=impl, device=jax.local_devices()[0])
-    return VecEnv(name=name, env=env, num_envs=num_envs, episode_length=episode_length,
-                  pool_size=fresh_start_pool_size(num_envs, refill_every, episode_length))
+    return env
+
+
+@functools.cache
+def _traced_once(fn: Callable) -> Callable:
+    """fn jitted, so that every program calling it (init, the rollout's steps and refills, the
+    evaluator) reuses one Python trace: MJX's reset and step take seconds each to trace on the
+    CPU. inline=True puts the traced ops into each program as before, so XLA compiles the same
+    graph to the same numbers (a nested call would change its fusion)."""
+    return jax.jit(fn, inline=True)
 
 
 def _physics_precision():
@@ -183,13 +203,6 @@ def _physics_precision():
 def _finite(x: jax.Array) -> jax.Array:
     # NaN physics must not reach the networks: the step is flagged terminated instead.
     return jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
-
-
-def _reward_and_termination(inner: Any) -> tuple[jax.Array, jax.Array]:
-    # A NaN reward (NaN physics, mujoco_playground #240) must not reach the critic: it is
-    # zeroed and the episode ends there, as it does when the env flags NaN physics as done.
-    finite = jnp.isfinite(inner.reward)
-    return jnp.where(finite, inner.reward, 0.0), (inner.done > 0) | ~finite
 
 
 def _where_tree(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
@@ -701,15 +714,10 @@ def default_run_dir(trainer: Any) -> str:
     return f"runs/{trainer.model.lower()}-{cfg.task}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-def all_finite(tree: Any) -> bool:
-    return all(bool(jnp.isfinite(x).all()) for x in jax.tree_util.tree_leaves(tree)
-               if jnp.issubdtype(x.dtype, jnp.floating))
-
-
 def check_finite(metrics: dict, runner: Any, env_steps: int, run_dir: Path) -> None:
     """Stop the run, naming the step and what went bad, before anything is saved."""
     bad = sorted(k for k, v in metrics.items() if not np.isfinite(v).all())
-    if not all_finite(runner.params):
+    if not all(np.isfinite(x).all() for x in jax.tree_util.tree_leaves(runner.params)):
         bad.append("parameters")
     if bad:
         raise FloatingPointError(f"non-finite {', '.join(bad)} in the chunk ending at env step "
@@ -724,12 +732,15 @@ def seed_sharding(cfg: Any, runner: Any) -> tuple[Any, Any]:
     and XLA inserts the gradient all-reduce where envs are split: no hand-written collectives.
     """
     devices = jax.devices()
+    if len(devices) == 1:
+        # No mesh: its axes enter the type of every traced value, so the env's reset and step
+        # traced for init (before the runner is placed) would be traced again (_traced_once).
+        one = jax.sharding.SingleDeviceSharding(devices[0])
+        return jax.tree_util.tree_map(lambda _: one, runner), one
     mesh = jax.sharding.Mesh(np.array(devices), ("devices",))
     spec = jax.sharding.PartitionSpec
     replicated = jax.sharding.NamedSharding(mesh, spec())
     all_replicated = jax.tree_util.tree_map(lambda _: replicated, runner)
-    if len(devices) == 1:
-        return all_replicated, replicated
     if cfg.num_seeds % len(devices) == 0:
         split = jax.sharding.NamedSharding(mesh, spec("devices"))
         return jax.tree_util.tree_map(lambda _: split, runner), replicated
