@@ -92,6 +92,14 @@ def three_seeds(tmp_path_factory, two_devices):
     return run_dir, printed.getvalue()
 
 
+@pytest.fixture(scope="module")
+def seed_one(tmp_path_factory):
+    """Seed 1 alone on one device: the reference of the three-seed and the env-sharded runs."""
+    run_dir = tmp_path_factory.mktemp("seed-one") / "run"
+    assert R.main(TWO_CHUNKS + ["--seed", "1", "--run-dir", str(run_dir)]) == 0
+    return _records(run_dir)
+
+
 def test_the_console_counts_env_steps_per_seed_as_the_header_and_the_last_line(three_seeds):
     lines = three_seeds[1].splitlines()
     assert any("= 8,192 steps per seed" in line for line in lines)  # the header
@@ -102,16 +110,14 @@ def test_the_console_counts_env_steps_per_seed_as_the_header_and_the_last_line(t
     assert "-> " in lines[-2] and "at step 8,192 (mean over seeds)" in lines[-2]
 
 
-def test_each_seed_of_a_multi_seed_run_equals_its_single_seed_run(three_seeds, tmp_path):
-    three_seeds = three_seeds[0]
-    records = _records(three_seeds)
+def test_each_seed_of_a_multi_seed_run_equals_its_single_seed_run(three_seeds, seed_one):
+    records = _records(three_seeds[0])
     assert [(r["seed"], r["env_steps"]) for r in records] == [
         (s, step) for step in (0, 4096, 8192) for s in (0, 1, 2)]
-    assert R.main(TWO_CHUNKS + ["--seed", "1", "--run-dir", str(tmp_path / "one")]) == 0
     # vmap's batched matmuls sum in another order than the single-seed program's, and RL
     # feedback grows the difference (measured at b8a74f5: 4e-4 relative on an eval return of
     # 0.0035 after two chunks, 2e-5 on the value loss); a seed mix-up is a different run.
-    _same([r for r in records if r["seed"] == 1], _records(tmp_path / "one"), rtol=2e-3)
+    _same([r for r in records if r["seed"] == 1], seed_one, rtol=2e-3)
     assert records[0]["eval_return_mean"] != records[1]["eval_return_mean"], "seeds must differ"
 
 
@@ -125,11 +131,10 @@ def test_seeds_sharded_over_two_devices_match_the_single_device_run(two_devices,
     _same(_first_chunk(sharded), _first_chunk(single), atol=1e-4, rtol=5e-3)
 
 
-def test_envs_sharded_over_four_devices_match_the_single_device_run(tmp_path):
-    sharded = _start_on_cpu_devices(4, TWO_CHUNKS, tmp_path / "sharded")  # beside this one
-    assert R.main(TWO_CHUNKS + ["--run-dir", str(tmp_path / "single")]) == 0
+def test_envs_sharded_over_four_devices_match_the_single_device_run(seed_one, tmp_path):
+    sharded = _start_on_cpu_devices(4, TWO_CHUNKS + ["--seed", "1"], tmp_path / "sharded")
     _finished_on(4, sharded)
-    _same(_first_chunk(_records(tmp_path / "sharded")), _first_chunk(_records(tmp_path / "single")))
+    _same(_first_chunk(_records(tmp_path / "sharded")), _first_chunk(seed_one))
 
 
 def test_two_hosts_with_distributed_match_the_single_process_run(two_devices, tmp_path):

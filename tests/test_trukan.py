@@ -348,23 +348,26 @@ def test_obs_stats_merge_matches_numpy_mean_and_variance():
     np.testing.assert_allclose(normalized.mean(0), 0.0, atol=1e-4)
 
 
-def test_learns_cartpole_swingup_well_above_a_random_policy(tmp_path):
-    # Measured on the CPU: uniform random actions score about 25 on CartpoleSwingup (64
-    # episodes: 25.2 +- 18.3); this run (seed 0) reaches about 100 (seeds 1, 2: 215 and 11).
-    cfg = R.Config(task="CartpoleSwingup", num_envs=256, num_eval_envs=16, unroll_length=16,
-                   num_minibatches=8, accumulate=1, update_epochs=4, hidden=16,
-                   learning_rate=1e-3, total_steps=400_000, eval_every=200_000,
-                   run_dir=str(tmp_path / "run"))
+def test_learns_cartpole_swingup_far_above_its_untrained_and_a_random_policy(tmp_path):
+    # Measured on the CPU at --preset tuned, 64 envs, hidden 16: the untrained policy scores
+    # 0.4 (--head-scale 0.01: its actions start near 0), uniform random actions about 25 (64
+    # episodes: 25.2 +- 18.3), and this run (seed 0) 206 after 61,440 steps and 296 after
+    # 122,880 (seeds 0-2 in one three-seed program: 196, 187, 193). The paper's schedule is no
+    # test of learning at a test's size: this test's run before (256 envs, 401,408 steps,
+    # 4 epochs) scored 166.1 untrained and 106.3 at its end, above twice random all along.
+    cfg = R.Config(**{**R.PRESETS["tuned"], "task": "CartpoleSwingup", "num_envs": 64,
+                      "num_eval_envs": 16, "hidden": 16, "eval_every": 61_440,
+                      "total_steps": 2 * 61_440}, run_dir=str(tmp_path / "run"))
     _, run_dir = common.train(R.make_train(cfg))
-    trained = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[-1])
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    untrained, trained = records[0]["eval_return_mean"], records[-1]["eval_return_mean"]
     env = common.make_env("CartpoleSwingup", num_envs=64)
     random_policy = lambda _, obs, key: jax.random.uniform(  # noqa: E731
         key, (obs.shape[0], 1), minval=-1.0, maxval=1.0)
     random_return = float(common.make_evaluator(env, random_policy)(None, jax.random.PRNGKey(0))[
         "eval_return_mean"])
     assert 10 < random_return < 40
-    assert trained["eval_return_mean"] > 2 * random_return, (trained["eval_return_mean"],
-                                                             random_return)
+    assert trained > 4 * max(random_return, untrained), (untrained, trained, random_return)
 
 
 # --- The rollout path: what collect() stores is what the losses read ----------------------
