@@ -451,6 +451,8 @@ def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_r
     assert analyze.results_table(brax_advantage) in page  # the MLP with Brax's advantages
     for cell in ("mlp-PointMass", "mlp-PointMass-squash"):  # Brax's init, then its policy too
         assert analyze.results_table([str(root / "results" / "brax-init" / cell)]) in page
+    for cell in ("mlp-PointMass", "mlp-PointMass-batch"):  # every difference at once
+        assert analyze.results_table([str(root / "results" / "brax-all" / cell)]) in page
     import seeds_table
 
     assert seeds_table.table() in page  # PointMass over six seeds
