@@ -453,6 +453,8 @@ def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_r
         assert analyze.results_table([str(root / "results" / "brax-init" / cell)]) in page
     for cell in ("mlp-PointMass", "mlp-PointMass-batch"):  # every difference at once
         assert analyze.results_table([str(root / "results" / "brax-all" / cell)]) in page
+    widths = sorted(str(p) for p in (root / "results" / "brax-widths").glob("mlp-PointMass-s*"))
+    assert analyze.results_table(widths) in page  # Brax PPO's network widths
     import seeds_table
 
     assert seeds_table.table() in page  # PointMass over six seeds
