@@ -775,10 +775,11 @@ def eval_keys(cfg: Any, chunks_done: int) -> jax.Array:
 
 
 def init_runners(trainer: Any) -> Any:
-    """Runner states of all seeds stacked on a leading axis: seed s uses PRNGKey(seed + s)."""
+    """Runner states of all seeds stacked on a leading axis: seed s uses PRNGKey(seed + s).
+    Seed after seed (lax.map): a vmapped batch of QRs can deadlock the CPU (docs/design.md)."""
     cfg = trainer.cfg
     keys = jnp.stack([jax.random.PRNGKey(cfg.seed + s) for s in range(cfg.num_seeds)])
-    return jax.jit(jax.vmap(trainer.init))(keys)
+    return jax.jit(lambda keys: jax.lax.map(trainer.init, keys))(keys)
 
 
 class RunLog:

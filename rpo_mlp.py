@@ -35,12 +35,17 @@ BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate":
         "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
 CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": BRAX}  # the same in every rpo file
 # What a preset sets in this file's network: brax and tuned use Brax PPO's SiLU, with which the
-# MLP learns PointMass from every seed (CleanRL's tanh from 2 of 6; docs/tuning.md).
-PRESETS = common.merge_presets(CORE_PRESETS, {"brax": {"activation": "silu"},
+# MLP learns PointMass from every seed (CleanRL's tanh from 2 of 6); brax also Brax PPO's
+# widths, which close its PointMass gap to Brax PPO (docs/tuning.md).
+PRESETS = common.merge_presets(CORE_PRESETS, {"brax": {"activation": "silu", "widths": "brax"},
                                               "tuned": {"activation": "silu"}})
 
 
 _flag = common.flag  # a field with its --help text
+# --widths NAME: the hidden widths of the (policy, value) networks; None: two layers of --hidden.
+# Brax PPO's are Playground's DM Control config (policy 4 x 32, value 5 x 256).
+BRAX_WIDTHS = {"hidden": (None, None), "brax": ((32,) * 4, (256,) * 5),
+               "brax-policy": ((32,) * 4, None), "brax-value": (None, (256,) * 5)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +99,9 @@ class Config:
     value_params: int = _flag(38_000, "target value parameter count for the automatic width")
     hidden: int | None = _flag(None, "hidden width (default: chosen to fit the two targets)")
     # --- network flags (MLP) ------------------------------------------------------------------
+    widths: str = _flag("hidden", "hidden: two hidden layers of --hidden in each network "
+                        "(CleanRL); brax: Brax PPO's 4 x 32 policy and 5 x 256 value network; "
+                        "brax-policy, brax-value: that network only", choices=tuple(BRAX_WIDTHS))
     activation: str = _flag("tanh", "hidden activation: tanh (CleanRL's RPO) or silu (Brax's "
                                     "swish)", choices=("tanh", "silu"))
 
@@ -142,21 +150,24 @@ def orthogonal(key: jax.Array, fan_in: int, fan_out: int, gain: float) -> jax.Ar
 def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
     """CleanRL's layer_init: orthogonal weights with gain sqrt(2) in the hidden layers, 0.01 on
     the actor's output (a near-zero mean and raw std to start) and 1 on the critic's; zero
-    biases. The actor is the network with more than one output."""
-    sizes = [in_size, hidden, hidden, out_size]
-    gains = [2 ** 0.5, 2 ** 0.5, 1.0 if out_size == 1 else 0.01]
-    keys = jax.random.split(key, 3)
+    biases. The actor is the network with more than one output; --widths sets its hidden
+    layers."""
+    policy_widths, value_widths = BRAX_WIDTHS[cfg.widths]
+    widths = (value_widths if out_size == 1 else policy_widths) or (hidden, hidden)
+    sizes = [in_size, *widths, out_size]
+    gains = [2 ** 0.5] * len(widths) + [1.0 if out_size == 1 else 0.01]
+    keys = jax.random.split(key, len(gains))
     return {f"layer{i}": {"weight": orthogonal(keys[i], sizes[i], sizes[i + 1], gains[i]),
-                          "bias": jnp.zeros(sizes[i + 1])} for i in range(3)}
+                          "bias": jnp.zeros(sizes[i + 1])} for i in range(len(gains))}
 
 
 def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
-    """x (..., in) -> (..., out): two hidden layers with the activation, a linear output."""
+    """x (..., in) -> (..., out): the hidden layers with the activation, a linear output."""
     activation = jnp.tanh if cfg.activation == "tanh" else jax.nn.silu
-    for i in range(3):
+    for i in range(len(params)):
         layer = params[f"layer{i}"]
         x = x @ layer["weight"] + layer["bias"]
-        x = activation(x) if i < 2 else x
+        x = activation(x) if i < len(params) - 1 else x
     return x
 
 

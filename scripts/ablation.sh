@@ -38,6 +38,9 @@ declare -A FLAGS=(
   [brax+squash]="--preset brax --squash tanh"  # Brax's tanh-squashed Gaussian and its entropy
   [brax+hidden256]="--preset brax --hidden 256"  # the MLP only: Brax's value width, 2 layers
   [brax+hidden32]="--preset brax --hidden 32"  # the MLP only: Brax's policy width, 2 layers
+  [brax+our-widths]="--preset brax --widths hidden"  # the MLP only: 2 layers of --hidden each
+  [brax+our-policy-widths]="--preset brax --widths brax-value"  # the MLP only
+  [brax+our-value-widths]="--preset brax --widths brax-policy"  # the MLP only
   [brax-gamma]="--preset brax --gamma 0.97"
   [brax-epochs]="--preset brax --update-epochs 4"
   [brax-ent]="--preset brax --ent-coef 0.002"
@@ -66,6 +69,10 @@ declare -A FLAGS=(
 # 0.01, so they keep the TruKAN code's init (as tuned-reference-init, the former tuned cells).
 REFERENCE_INIT=(tuned-gamma tuned-epochs tuned-ent tuned-rewards tuned+std0.5 tuned+kl tuned+zeta
                 tuned+zeta+rollout tuned+zeta+rollout+floor)
+# The MLP's cells of these settings ran before brax set Brax PPO's widths (--widths brax), so
+# they keep the MLP's two layers of --hidden: compare them with brax+our-widths.
+HIDDEN_WIDTHS=(brax+batch brax+cleanrl-tanh brax+hidden256 brax+hidden32 brax+squash brax-ent
+               brax-epochs brax-gamma brax-rewards brax-zeta)
 declare -A FILE=([mlp]=rpo_mlp.py [trukan-fixed]=rpo_trukan.py [kan]=rpo_kan.py
                  [sinekan]=rpo_sinekan.py [trukan-learnable]="rpo_trukan.py --learnable-knots")
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
@@ -75,6 +82,8 @@ for setting in "${@:-${!FLAGS[@]}}"; do
     dir=results/ablation/$setting/$model-$task flags=${FLAGS[$setting]}
     if [[ $model == trukan-* && " ${REFERENCE_INIT[*]} " == *" $setting "* ]]; then
       flags+=" ${FLAGS[tuned-reference-init]#--preset tuned }"; fi
+    if [[ $model == mlp && " ${HIDDEN_WIDTHS[*]} " == *" $setting "* ]]; then
+      flags+=" --widths hidden"; fi
     if [ -n "${DRY_RUN:-}" ]; then echo "${FILE[$model]} --task $task $SIZE $flags --run-dir $dir"; continue; fi
     if grep -qs "\"env_steps\": $STEPS," "$dir/metrics.jsonl"; then echo "$dir: finished"
     elif [ -f "$dir/checkpoint.npz" ]; then $PY ${FILE[$model]%% *} --resume "$dir"

@@ -23,7 +23,8 @@ SEEDS = ROOT / "results/pointmass-seeds"
 ROWS = {
     "Brax PPO": ([f"results/cpu/brax_ppo-PointMass-s{s}" for s in range(3)],
                  [f"{SEEDS}/brax_ppo-s{s}" for s in (3, 4, 5)]),
-    "MLP, `--preset brax` (SiLU)": (["results/cpu-brax/mlp-PointMass"], [f"{SEEDS}/mlp-brax-s3"]),
+    "MLP, `--preset brax --widths hidden` (SiLU)": (
+        ["results/ablation/brax+our-widths/mlp-PointMass"], [f"{SEEDS}/mlp-brax-s3"]),
     "MLP, `--preset brax --activation tanh` (CleanRL's)": (
         ["results/ablation/brax+cleanrl-tanh/mlp-PointMass"], [f"{SEEDS}/mlp-brax+cleanrl-tanh-s3"]),
     "MLP, tanh, `--unroll-length 480 --num-minibatches 32`": (

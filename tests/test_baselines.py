@@ -5,6 +5,7 @@ import dataclasses
 import inspect
 import json
 import math
+import types
 
 import chex
 import jax
@@ -197,7 +198,8 @@ def test_every_rpo_file_stays_within_600_lines(module):
 def _shared_flags(module):
     network_flags = {"order", "num_knots", "knot_low", "knot_high", "learnable_knots", "knots",
                      "slow_lr_scale", "layer_norm", "norm", "grid", "grid_low",
-                     "grid_high", "activation", "head_scale", "amplitude_init", "coef_init"}
+                     "grid_high", "activation", "widths", "head_scale", "amplitude_init",
+                     "coef_init"}
     return {f.name: f.default for f in dataclasses.fields(module.Config)
             if f.name not in network_flags}
 
@@ -264,6 +266,47 @@ def test_mlp_is_cleanrls_orthogonal_tanh_net_at_the_value_budget():
     h = np.tanh(np.tanh(np.asarray(x) @ actor["layer0"]["weight"]) @ actor["layer1"]["weight"])
     np.testing.assert_allclose(rpo_mlp.apply_network(actor, x, cfg),
                                h @ np.asarray(actor["layer2"]["weight"]), rtol=1e-4, atol=1e-6)
+
+
+def test_mlp_brax_widths_are_brax_ppos_4_x_32_policy_and_5_x_256_value_networks():
+    cfg = rpo_mlp.Config(widths="brax", activation="silu")
+    # By hand, PointMass (4 observations, 2 actions): (4 + 1) 32 + 3 (33 x 32) + 33 x 4 and
+    # (4 + 1) 256 + 4 (257 x 256) + 257; --hidden does not enter.
+    assert rpo_mlp.network_sizes(4, 2, 7, cfg) == (3_460, 264_705)
+    assert rpo_mlp.network_sizes(4, 2, 7, dataclasses.replace(cfg, widths="brax-policy")) == (
+        3_460, 5 * 7 + 8 * 7 + 8)
+    assert rpo_mlp.network_sizes(4, 2, 7, dataclasses.replace(cfg, widths="brax-value")) == (
+        5 * 7 + 8 * 7 + 8 * 4, 264_705)
+    critic = rpo_mlp.init_network(jax.random.PRNGKey(0), 4, 1, 7, cfg)
+    x = np.asarray(jax.random.normal(jax.random.PRNGKey(1), (3, 4)))
+    h = x
+    for i in range(5):  # five hidden SiLU layers, then a linear output
+        h = h @ np.asarray(critic[f"layer{i}"]["weight"])
+        h = h / (1 + np.exp(-h))
+    np.testing.assert_allclose(rpo_mlp.apply_network(critic, x, cfg),
+                               h @ np.asarray(critic["layer5"]["weight"]), rtol=1e-4, atol=1e-5)
+    assert rpo_mlp.PRESETS["brax"]["widths"] == "brax" and "widths" not in rpo_mlp.PRESETS["tuned"]
+
+
+def test_seeds_initialise_one_after_another_so_that_no_batch_of_qrs_deadlocks_the_cpu():
+    # A vmapped init of three seeds at --widths brax (batches of 256 x 256 QRs) deadlocked
+    # jaxlib 0.10.2's CPU thread pool in 3 of 3 full runs on 2 cores (docs/design.md).
+    cfg = rpo_mlp.Config(widths="brax")
+
+    def init(key):
+        actor_key, critic_key = jax.random.split(key)
+        return (rpo_mlp.init_network(actor_key, 5, 2, 7, cfg),
+                rpo_mlp.init_network(critic_key, 5, 1, 7, cfg))
+
+    trainer = types.SimpleNamespace(cfg=types.SimpleNamespace(seed=5, num_seeds=3), init=init)
+    program = str(jax.make_jaxpr(lambda: common.init_runners(trainer))())
+    qrs = [line for line in program.splitlines() if " = qr[" in line]
+    assert any("f32[256,256]" in line for line in qrs), qrs  # the critic's, one matrix each
+    assert not any("[3," in line for line in qrs), qrs  # not a batch of the three seeds
+    seeds = common.init_runners(trainer)
+    for s in range(3):  # bit for bit what each seed's own key gives
+        single = jax.jit(init)(jax.random.PRNGKey(5 + s))
+        chex.assert_trees_all_equal(jax.tree_util.tree_map(lambda x: x[s], seeds), single)
 
 
 @pytest.mark.parametrize("module", [rpo_trukan, rpo_mlp])
