@@ -135,7 +135,10 @@ def param_lr_scale(name: str, cfg: Config) -> float:
 
 
 def validate_network(cfg: Config) -> None:
-    """Nothing to check: --activation is a choice, the width is checked with the core flags."""
+    """--hidden must size a layer: at --widths brax both networks have Brax PPO's widths."""
+    if cfg.widths == "brax" and cfg.hidden is not None:
+        raise ValueError(f"--hidden {cfg.hidden} sizes no layer at --widths brax (as --preset "
+                         "brax sets); give --widths hidden, brax-policy or brax-value with it")
 
 
 def orthogonal(key: jax.Array, fan_in: int, fan_out: int, gain: float) -> jax.Array:

@@ -288,6 +288,16 @@ def test_mlp_brax_widths_are_brax_ppos_4_x_32_policy_and_5_x_256_value_networks(
     assert rpo_mlp.PRESETS["brax"]["widths"] == "brax" and "widths" not in rpo_mlp.PRESETS["tuned"]
 
 
+def test_hidden_at_brax_widths_is_refused_with_one_line(capsys):
+    code = rpo_mlp.main(["--preset", "brax", "--hidden", "64", "--task", "CartpoleBalance"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and lines == ["error: --hidden 64 sizes no layer at --widths brax (as "
+                                   "--preset brax sets); give --widths hidden, brax-policy or "
+                                   "brax-value with it"]
+    cfg = rpo_mlp.Config(preset="brax", widths="hidden", hidden=64)  # the ablation's way
+    rpo_mlp.validate_network(cfg)
+
+
 def test_seeds_initialise_one_after_another_so_that_no_batch_of_qrs_deadlocks_the_cpu():
     # A vmapped init of three seeds at --widths brax (batches of 256 x 256 QRs) deadlocked
     # jaxlib 0.10.2's CPU thread pool in 3 of 3 full runs on 2 cores (docs/design.md).
