@@ -453,7 +453,7 @@ def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_r
         assert analyze.results_table([str(root / "results" / "brax-init" / cell)]) in page
     for cell in ("mlp-PointMass", "mlp-PointMass-batch"):  # every difference at once
         assert analyze.results_table([str(root / "results" / "brax-all" / cell)]) in page
-    for task in ("PointMass", "CartpoleSwingup"):  # Brax PPO's network widths
+    for task in ("PointMass", "CartpoleSwingup", "WalkerWalk"):  # Brax PPO's network widths
         widths = sorted(str(p) for p in (root / "results" / "brax-widths").glob(f"mlp-{task}-s*"))
         assert analyze.results_table(widths) in page
     import seeds_table
