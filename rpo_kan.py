@@ -25,18 +25,17 @@ TASK_DEFAULTS = {"stand": {"zeta": 0.001, "ent_coef": 3e-3, "learning_rate": 2e-
                  "walk": {"zeta": 0.1, "ent_coef": 2e-3, "learning_rate": 1e-3},
                  "run": {"zeta": 0.2, "ent_coef": 2e-3, "learning_rate": 1e-3}}
 
-# --preset NAME sets these flags together, an explicit flag wins (docs/tuning.md). paper: the
-# defaults below. brax: Playground's Brax PPO for DM Control in this core's flags (the parity
-# check), minibatch num_envs / 2 x 30 and 16 epochs: as many gradient steps per env step.
-# tuned: what the ablation found best for the KAN models.
+# --preset NAME sets these flags together, an explicit flag wins (docs/tuning.md); the core's
+# are the same in every rpo file. paper: the defaults below. brax: Playground's Brax PPO for DM
+# Control in this core's flags (the parity check), minibatch num_envs / 2 x 30 and 16 epochs:
+# as many gradient steps per env step. tuned: what the ablation found best for the KAN models.
 BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate": 1,
         "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0, "learning_rate": 1e-3,
         "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
         "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
-CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": BRAX}  # the same in every rpo file
+CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": {**BRAX, "tanh_mean": True}}
 # What a preset sets in this file's network: nothing.
 PRESETS = common.merge_presets(CORE_PRESETS, {})
-
 
 _flag = common.flag  # a field with its --help text
 
@@ -80,6 +79,7 @@ class Config:
     adam_eps: float = _flag(1e-8, "AdamW epsilon")
     weight_decay: float = _flag(1e-4, "decoupled weight decay (on weight tensors, ndim >= 2)")
     max_grad_norm: float = _flag(0.5, "global gradient-norm clip (0 disables)")
+    tanh_mean: bool = _flag(False, "policy mean = tanh(network output), in the action range")
     min_std: float = _flag(1e-3, "policy std = min_std + (max_std - min_std) sigmoid(raw)")
     max_std: float = _flag(1.0, "upper bound of the policy std (actions live in [-1, 1])")
     squash: str = _flag("clip", "a Gaussian sample u as the action: clip(u, -1, 1) (CleanRL) or "
@@ -252,6 +252,7 @@ def policy_mean_std(actor: dict, obs: jax.Array, cfg: Config) -> tuple[jax.Array
     # A bounded std: with clipped actions a wider Gaussian costs the policy nothing while the
     # entropy bonus pays for it (unbounded: mean log-std ~12 after 27M HumanoidWalk steps).
     mean, raw_std = jnp.split(apply_network(actor, obs, cfg), 2, axis=-1)
+    mean = jnp.tanh(mean) if cfg.tanh_mean else mean  # past the clip a mean moves no action
     return mean, cfg.min_std + (cfg.max_std - cfg.min_std) * jax.nn.sigmoid(raw_std)
 
 

@@ -339,6 +339,21 @@ def test_a_preset_sets_its_flags_and_an_explicit_flag_wins(module):
     assert set(given) == {"gamma", "preset", "normalize_rewards"}
 
 
+def test_tanh_mean_keeps_the_policy_mean_inside_the_action_range():
+    # --tanh-mean (tuned): the mean is tanh of the network's output, so it cannot drift past
+    # the clip at +-1, where the env sees one action whatever the mean does; the std is as before.
+    cfg = rpo_mlp.Config(task="walk", hidden=8).resolved()
+    actor = rpo_mlp.init_network(jax.random.PRNGKey(0), 6, 4, 8, cfg)
+    actor["layer2"]["weight"] = actor["layer2"]["weight"] * 1000.0  # outputs far past +-1
+    obs = jax.random.normal(jax.random.PRNGKey(1), (32, 6))
+    free_mean, free_std = rpo_mlp.policy_mean_std(actor, obs, cfg)
+    mean, std = rpo_mlp.policy_mean_std(actor, obs, dataclasses.replace(cfg, tanh_mean=True))
+    assert float(jnp.abs(free_mean).max()) > 3 and float(jnp.abs(mean).max()) <= 1
+    chex.assert_trees_all_close((mean, std), (jnp.tanh(free_mean), free_std), rtol=1e-6)
+    assert not cfg.tanh_mean and "tanh_mean" not in rpo_mlp.PRESETS["brax"]  # paper, parity
+    assert all(m.PRESETS["tuned"]["tanh_mean"] for m in (rpo_trukan, rpo_kan, rpo_sinekan, rpo_mlp))
+
+
 def test_help_lists_every_presets_flags(capsys):
     with pytest.raises(SystemExit):
         rpo_trukan.main(["--help"])
