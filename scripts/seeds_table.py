@@ -19,12 +19,15 @@ SEEDS = ROOT / "results/pointmass-seeds"
 # setting: (its run dirs for seeds 0-2, for seeds 3-5), None where not run; "tanh, FLAGS" is
 # `--preset brax --activation tanh FLAGS` (these ran before the brax preset set SiLU);
 # "reference init, FLAGS" is `--preset tuned --coef-init reference --head-scale 1 FLAGS` (TruKAN's
-# rows that ran before tuned set its fan-in init)
+# rows that ran before tuned set its fan-in init). The KANs' tuned rows but `--preset tuned` ran
+# before tuned set --tanh-mean: "--no-tanh-mean" marks the unbounded mean (the grid until then).
 ROWS = {
     "Brax PPO": ([f"results/cpu/brax_ppo-PointMass-s{s}" for s in range(3)],
                  [f"{SEEDS}/brax_ppo-s{s}" for s in (3, 4, 5)]),
     "MLP, `--preset brax --widths hidden` (SiLU)": (
         ["results/ablation/brax+our-widths/mlp-PointMass"], [f"{SEEDS}/mlp-brax-s3"]),
+    "MLP, `--preset tuned --tanh-mean` (SiLU, our widths)": (
+        ["results/ablation/tuned+tanh-mean/mlp-PointMass"], None),
     "MLP, `--preset brax --activation tanh` (CleanRL's)": (
         ["results/ablation/brax+cleanrl-tanh/mlp-PointMass"], [f"{SEEDS}/mlp-brax+cleanrl-tanh-s3"]),
     "MLP, tanh, `--unroll-length 480 --num-minibatches 32`": (
@@ -34,7 +37,9 @@ ROWS = {
     "MLP, tanh, `--ent-coef 0.001`": (None, [f"{SEEDS}/mlp-brax+ent0.001-s3"]),
     "MLP, `--preset brax --ent-coef 0.002` (= `tuned-ent`)": (
         ["results/ablation/brax-ent/mlp-PointMass"], [f"{SEEDS}/mlp-brax+ent0.002-s3"]),
-    "TruKAN-Fixed, `--preset tuned`": (["results/cpu-tuned/trukan-fixed-PointMass"],
+    "TruKAN-Fixed, `--preset tuned`": (["results/cpu-tuned/trukan-fixed-PointMass"], None),
+    "TruKAN-Fixed, `--preset tuned --no-tanh-mean`": (
+        ["results/ablation/tuned-tanh-mean/trukan-fixed-PointMass"],
         [f"{SEEDS}/trukan-fixed-tuned-s3"]),
     "TruKAN-Fixed, `--preset tuned --learning-rate 3e-4`": (
         ["results/ablation/tuned+lr3e-4/trukan-fixed-PointMass"],
@@ -48,7 +53,9 @@ ROWS = {
     "TruKAN-Fixed, reference init, `--target-kl 0.05`": (
         ["results/ablation/tuned+kl/trukan-fixed-PointMass"],
         [f"{SEEDS}/trukan-fixed-tuned+kl-s3"]),
-    "TruKAN-Learnable, `--preset tuned`": (["results/cpu-tuned/trukan-learnable-PointMass"],
+    "TruKAN-Learnable, `--preset tuned`": (["results/cpu-tuned/trukan-learnable-PointMass"], None),
+    "TruKAN-Learnable, `--preset tuned --no-tanh-mean`": (
+        ["results/ablation/tuned-tanh-mean/trukan-learnable-PointMass"],
         [f"{SEEDS}/trukan-learnable-tuned-s3"]),
     "TruKAN-Learnable, `--preset tuned --learning-rate 3e-4`": (
         ["results/ablation/tuned+lr3e-4/trukan-learnable-PointMass"],
@@ -62,11 +69,14 @@ ROWS = {
     "TruKAN-Learnable, reference init, `--target-kl 0.05`": (
         ["results/ablation/tuned+kl/trukan-learnable-PointMass"],
         [f"{SEEDS}/trukan-learnable-tuned+kl-s3"]),
-    "KAN, `--preset tuned`": (["results/cpu-tuned/kan-PointMass"], [f"{SEEDS}/kan-tuned-s3"]),
+    "KAN, `--preset tuned`": (["results/cpu-tuned/kan-PointMass"], None),
+    "KAN, `--preset tuned --no-tanh-mean`": (
+        ["results/ablation/tuned-tanh-mean/kan-PointMass"], [f"{SEEDS}/kan-tuned-s3"]),
     "KAN, `--preset tuned --ent-coef 0.002`": (["results/ablation/tuned-ent/kan-PointMass"],
                                                [f"{SEEDS}/kan-tuned-ent-s3"]),
-    "SineKAN, `--preset tuned`": (["results/cpu-tuned/sinekan-PointMass"],
-                                  [f"{SEEDS}/sinekan-tuned-s3"]),
+    "SineKAN, `--preset tuned`": (["results/cpu-tuned/sinekan-PointMass"], None),
+    "SineKAN, `--preset tuned --no-tanh-mean`": (
+        ["results/ablation/tuned-tanh-mean/sinekan-PointMass"], [f"{SEEDS}/sinekan-tuned-s3"]),
     "SineKAN, `--preset tuned --learning-rate 3e-4`": (
         ["results/ablation/tuned+lr3e-4/sinekan-PointMass"], None),
     "SineKAN, `--preset tuned --amplitude-init fan-out`": (

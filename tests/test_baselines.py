@@ -351,7 +351,9 @@ def test_tanh_mean_keeps_the_policy_mean_inside_the_action_range():
     assert float(jnp.abs(free_mean).max()) > 3 and float(jnp.abs(mean).max()) <= 1
     chex.assert_trees_all_close((mean, std), (jnp.tanh(free_mean), free_std), rtol=1e-6)
     assert not cfg.tanh_mean and "tanh_mean" not in rpo_mlp.PRESETS["brax"]  # paper, parity
-    assert all(m.PRESETS["tuned"]["tanh_mean"] for m in (rpo_trukan, rpo_kan, rpo_sinekan, rpo_mlp))
+    # tuned sets it for the KANs; the MLP keeps its unbounded mean (tuning.md: it loses seeds)
+    assert all(m.PRESETS["tuned"]["tanh_mean"] for m in (rpo_trukan, rpo_kan, rpo_sinekan))
+    assert "tanh_mean" not in rpo_mlp.PRESETS["tuned"]
 
 
 def test_help_lists_every_presets_flags(capsys):
