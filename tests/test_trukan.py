@@ -349,10 +349,11 @@ def test_obs_stats_merge_matches_numpy_mean_and_variance():
 
 
 def test_learns_cartpole_swingup_far_above_its_untrained_and_a_random_policy(tmp_path):
-    # Measured on the CPU at --preset tuned, 64 envs, hidden 16: the untrained policy scores
-    # 0.4 (--head-scale 0.01: its actions start near 0), uniform random actions about 25 (64
-    # episodes: 25.2 +- 18.3), and this run (seed 0) 206 after 61,440 steps and 296 after
-    # 122,880 (seeds 0-2 in one three-seed program: 196, 187, 193). The paper's schedule is no
+    # Measured on the CPU at --preset tuned (d8f89dc, with its --tanh-mean), 64 envs, hidden
+    # 16: the untrained policy scores 0.4 (--head-scale 0.01: its actions start near 0),
+    # uniform random actions about 25 (64 episodes: 25.2 +- 18.3), and this run (seed 0) 189
+    # after 61,440 steps and 229 after 122,880 (seeds 0-2 in one three-seed program: 166, 259
+    # and 34, so at this size a seed can stay low: the test keeps seed 0). The paper's schedule is no
     # test of learning at a test's size: this test's run before (256 envs, 401,408 steps,
     # 4 epochs) scored 166.1 untrained and 106.3 at its end, above twice random all along.
     cfg = R.Config(**{**R.PRESETS["tuned"], "task": "CartpoleSwingup", "num_envs": 64,
