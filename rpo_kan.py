@@ -33,9 +33,9 @@ BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate":
         "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0, "learning_rate": 1e-3,
         "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
         "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
-CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": BRAX}
-# tuned's network part: a mean inside the action range (docs/tuning.md)
-PRESETS = common.merge_presets(CORE_PRESETS, {"tuned": {"tanh_mean": True}})
+CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": {**BRAX, "tanh_mean": True}}
+# What a preset sets in this file's network: nothing.
+PRESETS = common.merge_presets(CORE_PRESETS, {})
 
 _flag = common.flag  # a field with its --help text
 

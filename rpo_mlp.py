@@ -33,12 +33,13 @@ BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate":
         "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0, "learning_rate": 1e-3,
         "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
         "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
-CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": BRAX}
+CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": {**BRAX, "tanh_mean": True}}
 # What a preset sets in this file's network: brax and tuned use Brax PPO's SiLU, with which the
 # MLP learns PointMass from every seed (CleanRL's tanh from 2 of 6); brax also Brax PPO's
-# widths, which close its PointMass gap to Brax PPO (docs/tuning.md).
+# widths, which close its PointMass gap to Brax PPO; tuned keeps the unbounded mean, with which
+# the MLP loses fewer PointMass seeds (docs/tuning.md).
 PRESETS = common.merge_presets(CORE_PRESETS, {"brax": {"activation": "silu", "widths": "brax"},
-                                              "tuned": {"activation": "silu"}})
+                                              "tuned": {"activation": "silu", "tanh_mean": False}})
 
 _flag = common.flag  # a field with its --help text
 # --widths NAME: the hidden widths of the (policy, value) networks; None: two layers of --hidden.

@@ -75,8 +75,8 @@ REFERENCE_INIT=(tuned-gamma tuned-epochs tuned-ent tuned-rewards tuned+std0.5 tu
 # they keep the MLP's two layers of --hidden: compare them with brax+our-widths.
 HIDDEN_WIDTHS=(brax+batch brax+cleanrl-tanh brax+hidden256 brax+hidden32 brax+squash brax-ent
                brax-epochs brax-gamma brax-rewards brax-zeta)
-# The KANs' cells of these settings ran before tuned set --tanh-mean for them, so they keep the
-# unbounded mean: compare them with tuned-tanh-mean (the tuned grid's cells until then).
+# The cells of these settings ran before tuned set --tanh-mean (the MLP's tuned unsets it), so
+# they keep the unbounded mean: compare them with tuned-tanh-mean (the tuned grid until then).
 UNBOUNDED_MEAN=(tuned-gamma tuned-epochs tuned-ent tuned-ent5e-3 tuned-head tuned-ent-head
                 tuned-fan-out tuned-ent-fan-out tuned+std0.5 tuned-reference-init tuned+kl
                 tuned+lr3e-4 tuned+lr3e-3 tuned+squash tuned-rewards tuned+zeta tuned+zeta+rollout
@@ -92,8 +92,7 @@ for setting in "${@:-${!FLAGS[@]}}"; do
       flags+=" ${FLAGS[tuned-reference-init]#--preset tuned }"; fi
     if [[ $model == mlp && " ${HIDDEN_WIDTHS[*]} " == *" $setting "* ]]; then
       flags+=" --widths hidden"; fi
-    if [[ $model != mlp && " ${UNBOUNDED_MEAN[*]} " == *" $setting "* ]]; then
-      flags+=" --no-tanh-mean"; fi
+    if [[ " ${UNBOUNDED_MEAN[*]} " == *" $setting "* ]]; then flags+=" --no-tanh-mean"; fi
     if [ -n "${DRY_RUN:-}" ]; then echo "${FILE[$model]} --task $task $SIZE $flags --run-dir $dir"; continue; fi
     if grep -qs "\"env_steps\": $STEPS," "$dir/metrics.jsonl"; then echo "$dir: finished"
     elif [ -f "$dir/checkpoint.npz" ]; then $PY ${FILE[$model]%% *} --resume "$dir"

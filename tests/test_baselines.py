@@ -353,7 +353,7 @@ def test_tanh_mean_keeps_the_policy_mean_inside_the_action_range():
     assert not cfg.tanh_mean and "tanh_mean" not in rpo_mlp.PRESETS["brax"]  # paper, parity
     # tuned sets it for the KANs; the MLP keeps its unbounded mean (tuning.md: it loses seeds)
     assert all(m.PRESETS["tuned"]["tanh_mean"] for m in (rpo_trukan, rpo_kan, rpo_sinekan))
-    assert "tanh_mean" not in rpo_mlp.PRESETS["tuned"]
+    assert rpo_mlp.PRESETS["tuned"]["tanh_mean"] is False
 
 
 def test_help_lists_every_presets_flags(capsys):
