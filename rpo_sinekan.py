@@ -103,6 +103,9 @@ class Config:
                                 "layers nearly blind to the input), or / g / sqrt(fan_in), an "
                                 "MLP's input sensitivity (docs/tuning.md)",
                                 choices=("fan-out", "fan-in"))
+    freq_init: str = _flag("reference", "frequencies at init: g in the first layer, g / (G+1) "
+                           "after as the SineKAN code (later sines nearly constant over the "
+                           "inputs), or g in every layer (docs/tuning.md)", choices=("reference", "g"))
 
     def resolved(self) -> "Config":
         """Fill the per-task defaults that were left unset."""
@@ -178,9 +181,8 @@ def sine_of_reduced(r: jax.Array) -> jax.Array:
 
 @jax.custom_jvp
 def sine(t: jax.Array) -> jax.Array:
-    """sin t from elementwise arithmetic, within 3e-7 of sin (its derivative of cos) for
-    |t| <= 100 (test_baselines): XLA's CPU sin is not vectorised, this is
-    (docs/performance.md)."""
+    """sin t from elementwise arithmetic, within 3e-7 of sin (its derivative of cos) for |t| <= 100
+    (test_baselines): XLA's CPU sin is not vectorised, this is (docs/performance.md)."""
     return sine_of_reduced(reduced_angle(t))
 
 
@@ -192,9 +194,8 @@ def sine_jvp(primals, tangents):
 
 
 def sinekan_basis(x: jax.Array, freq: jax.Array, phases: jax.Array) -> jax.Array:
-    """x (B, I), freq (G,), phases (I, G) -> sin(w_g x_i + p_ig), shape (B, I, G). The w_g x_i
-    are a (B I, 1) @ (1, G) matmul so that their gradients are matmuls: as a broadcast, the
-    frequencies' gradient was a reduction over B and I, slow on the CPU (docs/performance.md)."""
+    """x (B, I), freq (G,), phases (I, G) -> sin(w_g x_i + p_ig), (B, I, G). The w_g x_i as a matmul:
+    as a broadcast, the frequencies' gradient was a reduction, slow on the CPU (docs/performance.md)."""
     theta = (x.reshape(-1, 1) @ freq[None]).reshape(*x.shape, -1)
     return sine(theta + phases)
 
@@ -207,14 +208,15 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
 
 def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, first: bool,
                scale: float = 1.0) -> dict:
-    """As the SineKAN code: frequencies g (first layer) or g / (G+1); amplitudes one draw per
-    edge, N(0, 0.4^2) in the first layer and U(-1, 1) after, / g / fan_out (--amplitude-init
-    fan-in: / g / sqrt(fan_in)); bias 1 / fan_out; both times scale (--head-scale)."""
+    """As the SineKAN code: frequencies g (first layer) or g / (G+1) (--freq-init g: g); amplitudes
+    one draw per edge, N(0, 0.4^2) in the first layer and U(-1, 1) after, / g / fan_out
+    (--amplitude-init fan-in: / g / sqrt(fan_in)); bias 1 / fan_out; both times scale (--head-scale)."""
     g, shape = jnp.arange(1, cfg.grid + 1, dtype=jnp.float32), (fan_in, fan_out, 1)
     draw = (0.4 * jax.random.normal(key, shape) if first
             else jax.random.uniform(key, shape, minval=-1.0, maxval=1.0))
     norm = fan_out if cfg.amplitude_init == "fan-out" else fan_in ** 0.5
-    layer = {"freq": g if first else g / (cfg.grid + 1), "amplitude": draw / g / norm * scale,
+    freq = g if first or cfg.freq_init == "g" else g / (cfg.grid + 1)
+    layer = {"freq": freq, "amplitude": draw / g / norm * scale,
              "bias": jnp.full(fan_out, scale / fan_out)}
     if cfg.layer_norm:
         layer |= {"ln_scale": jnp.ones(fan_in), "ln_bias": jnp.zeros(fan_in)}
@@ -233,9 +235,8 @@ def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
 
 
 def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
-    """One layer's edges for `analyze.py edges`: x (B, I) its inputs -> the values the edges
-    see (after the LayerNorm, if any) and phi, a function (G, I) -> (G, I, O) evaluating
-    every phi_io(u) = sum_g A_iog sin(w_g u + p_ig) (the bias belongs to the node)."""
+    """One layer's edges for `analyze.py edges`: x (B, I) -> the values the edges see (after any
+    LayerNorm) and phi: (G, I) -> (G, I, O), every phi_io(u) = sum_g A_iog sin(w_g u + p_ig)."""
     u = layer_norm(x, layer["ln_scale"], layer["ln_bias"]) if cfg.layer_norm else x
     phases = sine_phases(x.shape[-1], cfg.grid)
     return {"inputs": u, "phi": lambda grid: jnp.einsum(

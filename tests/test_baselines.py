@@ -89,6 +89,11 @@ def test_sinekan_forward_matches_a_direct_numpy_evaluation():
     later = rpo_sinekan.init_layer(jax.random.PRNGKey(2), 4, 3, cfg, first=False)
     np.testing.assert_allclose(later["freq"], np.arange(1, 6) / 6, rtol=1e-6)
     np.testing.assert_allclose(later["bias"], 1 / 3)
+    g_everywhere = dataclasses.replace(cfg, freq_init="g")  # only the later frequencies change
+    later_g = rpo_sinekan.init_layer(jax.random.PRNGKey(2), 4, 3, g_everywhere, first=False)
+    np.testing.assert_allclose(later_g["freq"], np.arange(1, 6))
+    chex.assert_trees_all_close({k: v for k, v in later_g.items() if k != "freq"},
+                                {k: v for k, v in later.items() if k != "freq"})
 
 
 def test_sinekan_sine_and_its_derivative_match_numpy_sin_and_cos():
