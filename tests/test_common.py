@@ -428,8 +428,7 @@ def test_every_committed_cpu_grid_cell_ran_at_its_presets_flags():
             task = cell.name[len(model) + 1:]
             _assert_ran_with(cell, module, ["--task", task, "--preset", preset, *size, *flags])
             cells += 1
-    assert cells == 5 * 3 + 3 + 9  # the paper grid, the MLP at brax, the KANs at tuned (not
-    # yet WalkerWalk but TruKAN-Fixed's)
+    assert cells == 5 * 3 + 3 + 12  # the paper grid, the MLP at brax, the KANs at tuned
 
 
 def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_runs(capsys):
