@@ -2,11 +2,11 @@
 
     python scripts/first_actions.py [TASK ...]      (default: PointMass CartpoleSwingup)
 
-For each model at `--preset tuned` (SineKAN also with the SineKAN code's amplitudes, and with
-its whole init: --head-scale 1; TruKAN also with the TruKAN code's init), three
-seeds initialised as a 3-seed run initialises them: each seed's mean action on the first
-observations of 64 envs (averaged over the envs), and how much the mean action and the
-actor's last hidden layer vary over 1,024 standard-normal inputs, the scale of normalised
+For each model at `--preset tuned` (SineKAN also with the SineKAN code's amplitudes, with
+its whole init: --head-scale 1, and with --freq-init g; TruKAN also with the TruKAN code's
+init), three seeds initialised as a 3-seed run initialises them: each seed's mean action on
+the first observations of 64 envs (averaged over the envs), and how much the mean action and
+the actor's last hidden layer vary over 1,024 standard-normal inputs, the scale of normalised
 observations (std over the inputs, averaged over the units and seeds): how much the
 untrained network sees of its input.
 """
@@ -30,8 +30,8 @@ import rpo_trukan  # noqa: E402
 FAN_OUT = ["--amplitude-init", "fan-out"]  # the SineKAN code's amplitudes
 TRUKAN_REFERENCE = ["--coef-init", "reference", "--head-scale", "1"]  # tuned-reference-init
 MODELS = ((rpo_sinekan, ["--head-scale", "1", *FAN_OUT]), (rpo_sinekan, FAN_OUT),
-          (rpo_sinekan, []), (rpo_kan, []), (rpo_trukan, TRUKAN_REFERENCE), (rpo_trukan, []),
-          (rpo_mlp, []))
+          (rpo_sinekan, []), (rpo_sinekan, ["--freq-init", "g"]), (rpo_kan, []),
+          (rpo_trukan, TRUKAN_REFERENCE), (rpo_trukan, []), (rpo_mlp, []))
 
 
 def last_hidden(module, actor: dict, x: jax.Array, cfg) -> jax.Array:
@@ -65,6 +65,8 @@ def describe(module, flags: list[str], task: str) -> str:
     init = {rpo_sinekan: "amplitude_init", rpo_trukan: "coef_init"}.get(module)
     head = (f", --head-scale {trainer.cfg.head_scale:g} --{init.replace('_', '-')} "
             f"{getattr(trainer.cfg, init)}" if init else "")
+    if "--freq-init" in flags:
+        head += " --freq-init g"
     first = "; ".join(" ".join(f"{a:+.2f}" for a in m) for m in means)
     return (f"| {task} | {trainer.model}{head} | {first} | {np.mean(mean_spread):.4f} | "
             f"{np.mean(hidden_spread):.5f} |")
