@@ -37,7 +37,8 @@ ROWS = {
     "MLP, tanh, `--ent-coef 0.001`": (None, [f"{SEEDS}/mlp-brax+ent0.001-s3"]),
     "MLP, `--preset brax --ent-coef 0.002` (= `tuned-ent`)": (
         ["results/ablation/brax-ent/mlp-PointMass"], [f"{SEEDS}/mlp-brax+ent0.002-s3"]),
-    "TruKAN-Fixed, `--preset tuned`": (["results/cpu-tuned/trukan-fixed-PointMass"], None),
+    "TruKAN-Fixed, `--preset tuned`": (["results/cpu-tuned/trukan-fixed-PointMass"],
+                                       [f"{SEEDS}/trukan-fixed-tuned+tanh-mean-s3"]),
     "TruKAN-Fixed, `--preset tuned --no-tanh-mean`": (
         ["results/ablation/tuned-tanh-mean/trukan-fixed-PointMass"],
         [f"{SEEDS}/trukan-fixed-tuned-s3"]),
@@ -53,7 +54,8 @@ ROWS = {
     "TruKAN-Fixed, reference init, `--target-kl 0.05`": (
         ["results/ablation/tuned+kl/trukan-fixed-PointMass"],
         [f"{SEEDS}/trukan-fixed-tuned+kl-s3"]),
-    "TruKAN-Learnable, `--preset tuned`": (["results/cpu-tuned/trukan-learnable-PointMass"], None),
+    "TruKAN-Learnable, `--preset tuned`": (["results/cpu-tuned/trukan-learnable-PointMass"],
+                                           [f"{SEEDS}/trukan-learnable-tuned+tanh-mean-s3"]),
     "TruKAN-Learnable, `--preset tuned --no-tanh-mean`": (
         ["results/ablation/tuned-tanh-mean/trukan-learnable-PointMass"],
         [f"{SEEDS}/trukan-learnable-tuned-s3"]),
@@ -69,12 +71,14 @@ ROWS = {
     "TruKAN-Learnable, reference init, `--target-kl 0.05`": (
         ["results/ablation/tuned+kl/trukan-learnable-PointMass"],
         [f"{SEEDS}/trukan-learnable-tuned+kl-s3"]),
-    "KAN, `--preset tuned`": (["results/cpu-tuned/kan-PointMass"], None),
+    "KAN, `--preset tuned`": (["results/cpu-tuned/kan-PointMass"],
+                              [f"{SEEDS}/kan-tuned+tanh-mean-s3"]),
     "KAN, `--preset tuned --no-tanh-mean`": (
         ["results/ablation/tuned-tanh-mean/kan-PointMass"], [f"{SEEDS}/kan-tuned-s3"]),
     "KAN, `--preset tuned --ent-coef 0.002`": (["results/ablation/tuned-ent/kan-PointMass"],
                                                [f"{SEEDS}/kan-tuned-ent-s3"]),
-    "SineKAN, `--preset tuned`": (["results/cpu-tuned/sinekan-PointMass"], None),
+    "SineKAN, `--preset tuned`": (["results/cpu-tuned/sinekan-PointMass"],
+                                  [f"{SEEDS}/sinekan-tuned+tanh-mean-s3"]),
     "SineKAN, `--preset tuned --no-tanh-mean`": (
         ["results/ablation/tuned-tanh-mean/sinekan-PointMass"], [f"{SEEDS}/sinekan-tuned-s3"]),
     "SineKAN, `--preset tuned --learning-rate 3e-4`": (
