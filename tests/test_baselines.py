@@ -204,7 +204,7 @@ def _shared_flags(module):
     network_flags = {"order", "num_knots", "knot_low", "knot_high", "learnable_knots", "knots",
                      "slow_lr_scale", "layer_norm", "norm", "grid", "grid_low",
                      "grid_high", "activation", "widths", "head_scale", "amplitude_init",
-                     "coef_init"}
+                     "coef_init", "freq_init"}
     return {f.name: f.default for f in dataclasses.fields(module.Config)
             if f.name not in network_flags}
 
