@@ -65,8 +65,8 @@ def describe(module, flags: list[str], task: str) -> str:
     init = {rpo_sinekan: "amplitude_init", rpo_trukan: "coef_init"}.get(module)
     head = (f", --head-scale {trainer.cfg.head_scale:g} --{init.replace('_', '-')} "
             f"{getattr(trainer.cfg, init)}" if init else "")
-    if "--freq-init" in flags:
-        head += " --freq-init g"
+    if module is rpo_sinekan and trainer.cfg.freq_init != "reference":
+        head += f" --freq-init {trainer.cfg.freq_init}"
     first = "; ".join(" ".join(f"{a:+.2f}" for a in m) for m in means)
     return (f"| {task} | {trainer.model}{head} | {first} | {np.mean(mean_spread):.4f} | "
             f"{np.mean(hidden_spread):.5f} |")
