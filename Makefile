@@ -79,7 +79,8 @@ reproduce: install
 # resumes unfinished RPO ones from their checkpoints; an unfinished Brax PPO cell restarts
 # (Brax cannot resume). Compiled programs are cached in .jax_cache, which shortens Brax PPO's
 # later seeds. CPU_STEPS must be a whole number of CPU_EVAL and of Brax PPO's eval interval
-# (307,200 steps at 64 envs).
+# (307,200 steps at 64 envs). CPU_JOBS=2 trains two cells side by side (one program keeps
+# only ~1.4 of 2 cores busy); a failed cell fails the grid once the others have finished.
 PRESET ?= paper
 CPU_RESULTS ?= $(if $(filter paper,$(PRESET)),results/cpu,results/cpu-$(PRESET))
 BRAX_RESULTS ?= results/cpu
@@ -93,19 +94,21 @@ CPU_RPO = --preset $(PRESET) --perturb update --num-seeds 3 --num-envs $(CPU_ENV
 CPU_MODELS = "trukan-fixed rpo_trukan.py" "trukan-learnable rpo_trukan.py --learnable-knots" \
        "kan rpo_kan.py" "sinekan rpo_sinekan.py" "mlp rpo_mlp.py"
 CPU_DONE = grep -qs '"env_steps": $(CPU_STEPS),' $$dir/metrics.jsonl
+# Each line a cell prints starts with the cell's name.
+CPU_LOG = 2>&1 | sed -u 's|^|$$name: |'
+CPU_JOBS ?= 1
 reproduce-cpu: install
-	export JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache; \
-	for task in $(CPU_TASKS); do for seed in 0 1 2; do dir=$(BRAX_RESULTS)/brax_ppo-$$task-s$$seed; \
-	  if $(CPU_DONE); then echo "$$dir: finished"; else rm -rf $$dir; \
-	  $(BIN)/python brax_ppo.py --task $$task --seed $$seed --num-envs $(CPU_ENVS) \
-	    --num-eval-envs 16 --total-steps $(CPU_STEPS) --eval-every $(CPU_STEPS) \
-	    --run-dir $$dir || exit 1; fi; \
+	export JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache PYTHONUNBUFFERED=1; \
+	for task in $(CPU_TASKS); do for seed in 0 1 2; do name=brax_ppo-$$task-s$$seed; dir=$(BRAX_RESULTS)/$$name; \
+	  if $(CPU_DONE); then echo "$$dir: finished" >&2; else echo "{ rm -rf $$dir; \
+	  $(BIN)/python brax_ppo.py --task $$task --seed $$seed --num-envs $(CPU_ENVS) --num-eval-envs 16 \
+	    --total-steps $(CPU_STEPS) --eval-every $(CPU_STEPS) --run-dir $$dir; } $(CPU_LOG)"; fi; \
 	done; for model in $(CPU_MODELS); do \
-	  set -- $$model; dir=$(CPU_RESULTS)/$$1-$$task; shift; \
-	  if $(CPU_DONE); then echo "$$dir: finished"; \
-	  elif [ -f $$dir/checkpoint.npz ]; then $(BIN)/python $$1 --resume $$dir || exit 1; \
-	  else rm -rf $$dir; $(BIN)/python "$$@" --task $$task $(CPU_RPO) --run-dir $$dir || exit 1; fi; \
-	done; done
+	  set -- $$model; name=$$1-$$task; dir=$(CPU_RESULTS)/$$name; shift; \
+	  if $(CPU_DONE); then echo "$$dir: finished" >&2; \
+	  elif [ -f $$dir/checkpoint.npz ]; then echo "$(BIN)/python $$1 --resume $$dir $(CPU_LOG)"; \
+	  else echo "{ rm -rf $$dir; $(BIN)/python $$* --task $$task $(CPU_RPO) --run-dir $$dir; } $(CPU_LOG)"; fi; \
+	done; done | xargs -r -d '\n' -P $(CPU_JOBS) -I CELL bash -o pipefail -c CELL || exit 1
 	cells=$$(ls -d $(CPU_RESULTS)/* $(BRAX_RESULTS)/brax_ppo-* | sort -u); \
 	$(BIN)/python analyze.py plot $$cells -o $(CPU_FIGURE) && $(BIN)/python analyze.py table $$cells
 
