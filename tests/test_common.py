@@ -421,14 +421,29 @@ def test_every_committed_cpu_grid_cell_ran_at_its_presets_flags():
               "trukan-fixed": (rpo_trukan, []), "kan": (rpo_kan, []), "sinekan": (rpo_sinekan, []),
               "mlp": (rpo_mlp, [])}
     cells = 0
-    for grid, preset in (("cpu", "paper"), ("cpu-brax", "brax"), ("cpu-tuned", "tuned")):
+    for grid, preset in (("cpu", "paper"), ("cpu-brax", "brax"), ("cpu-tuned", "tuned"),
+                         ("cpu-tuned-j2", "tuned")):
         for cell in sorted((root / "results" / grid).glob("[!b]*")):  # not brax_ppo-*
             model = next(name for name in models if cell.name.startswith(name + "-"))
             module, flags = models[model]
             task = cell.name[len(model) + 1:]
             _assert_ran_with(cell, module, ["--task", task, "--preset", preset, *size, *flags])
             cells += 1
-    assert cells == 5 * 3 + 3 + 12  # the paper grid, the MLP at brax, the KANs at tuned
+    assert cells == 5 * 3 + 3 + 12 + 12  # the paper grid, the MLP at brax, the KANs at tuned twice
+
+
+def test_the_tuned_grid_trained_two_cells_at_a_time_has_the_same_numbers_but_its_timings():
+    """CPU_JOBS=2 (results/cpu-tuned-j2) changes how long the cells take, not what they compute."""
+    root = Path(common.__file__).parent / "results"
+    timings = {"wall_time", "sps", "compile_seconds", "train_seconds", "eval_seconds"}
+    cells = sorted(p.name for p in (root / "cpu-tuned").iterdir())
+    assert cells == sorted(p.name for p in (root / "cpu-tuned-j2").iterdir())
+    for cell in cells:
+        one, two = (common.read_metrics(root / grid / cell) for grid in ("cpu-tuned", "cpu-tuned-j2"))
+        assert len(one) == len(two) == 18, cell  # 6 evaluations x 3 seeds
+        for a, b in zip(one, two):
+            assert {k: v for k, v in a.items() if k not in timings} == \
+                   {k: v for k, v in b.items() if k not in timings}, (cell, a["env_steps"])
 
 
 def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_runs(capsys):
