@@ -446,6 +446,53 @@ def test_the_tuned_grid_trained_two_cells_at_a_time_has_the_same_numbers_but_its
                    {k: v for k, v in b.items() if k not in timings}, (cell, a["env_steps"])
 
 
+# A stand-in for .venv/bin/python in the grid driver below: it logs its argv, "trains" by
+# writing a finished metrics.jsonl into its run dir, and fails for fail.py until $MENDED is set.
+FAKE_PYTHON = """#!/usr/bin/env bash
+echo "$*" >> "$CALLS"
+[ "$1" = analyze.py ] && exit 0
+dir=; prev=
+for arg in "$@"; do case $prev in --run-dir|--resume) dir=$arg;; esac; prev=$arg; done
+echo "training $1"
+if [ "$1" = fail.py ] && [ -z "${MENDED:-}" ]; then echo "diverged" >&2; exit 3; fi
+mkdir -p "$dir" && echo '{"env_steps": 307200, "seed": 0}' > "$dir/metrics.jsonl"
+"""
+
+
+def test_the_cpu_grid_trains_each_cell_once_two_at_a_time_and_a_failed_cell_fails_it(tmp_path):
+    """make reproduce-cpu CPU_JOBS=2 with a fake python: every cell runs (the failed one does not
+    stop the others), the grid exits non-zero before its figure, each line carries its cell's
+    name, a rerun trains only what is unfinished (resuming a cell with a checkpoint)."""
+    root = Path(common.__file__).parent
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "python").write_text(FAKE_PYTHON)
+    (tmp_path / "bin" / "python").chmod(0o755)
+    (tmp_path / "res" / "part-PointMass").mkdir(parents=True)
+    (tmp_path / "res" / "part-PointMass" / "checkpoint.npz").write_bytes(b"")
+    make = ["make", "-s", "reproduce-cpu", f"BIN={tmp_path / 'bin'}", "CPU_JOBS=2",
+            "CPU_TASKS=PointMass", f"CPU_RESULTS={tmp_path / 'res'}",
+            f"BRAX_RESULTS={tmp_path / 'brax'}", f"CPU_FIGURE={tmp_path / 'grid.png'}",
+            'CPU_MODELS="ok ok.py --flag" "bad fail.py" "part part.py"']
+    env = {**os.environ, "CALLS": str(tmp_path / "calls")}
+    first = subprocess.run(make, cwd=root, env=env, capture_output=True, text=True)
+    assert first.returncode != 0
+    calls = (tmp_path / "calls").read_text().splitlines()
+    assert len(calls) == 6 and not any(c.startswith("analyze.py") for c in calls)  # no figure
+    assert sum(c.startswith("brax_ppo.py --task PointMass --seed") for c in calls) == 3
+    assert "ok.py --flag --task PointMass --preset paper --perturb update" in " ".join(calls)
+    assert f"part.py --resume {tmp_path / 'res' / 'part-PointMass'}" in calls
+    assert "bad-PointMass: diverged" in first.stdout + first.stderr
+    assert "ok-PointMass: training ok.py" in first.stdout
+    for cell in ("ok-PointMass", "part-PointMass"):  # trained although bad-PointMass failed
+        assert common.read_metrics(tmp_path / "res" / cell)[0]["env_steps"] == 307200
+    second = subprocess.run(make, cwd=root, env={**env, "MENDED": "1"}, capture_output=True,
+                            text=True)
+    assert second.returncode == 0, second.stderr
+    calls = (tmp_path / "calls").read_text().splitlines()[6:]
+    assert [c.split()[:2] for c in calls] == [["fail.py", "--task"], ["analyze.py", "plot"],
+                                              ["analyze.py", "table"]]
+
+
 def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_runs(capsys):
     root = Path(common.__file__).parent
     sys.path.insert(0, str(root / "scripts"))
