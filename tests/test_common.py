@@ -479,7 +479,8 @@ def test_the_cpu_grid_trains_each_cell_once_two_at_a_time_and_a_failed_cell_fail
     calls = (tmp_path / "calls").read_text().splitlines()
     assert len(calls) == 6 and not any(c.startswith("analyze.py") for c in calls)  # no figure
     assert sum(c.startswith("brax_ppo.py --task PointMass --seed") for c in calls) == 3
-    assert "ok.py --flag --task PointMass --preset paper --perturb update" in " ".join(calls)
+    assert any(c.startswith("ok.py --flag --task PointMass --preset paper --perturb update")
+               for c in calls)
     assert f"part.py --resume {tmp_path / 'res' / 'part-PointMass'}" in calls
     assert "bad-PointMass: diverged" in first.stdout + first.stderr
     assert "ok-PointMass: training ok.py" in first.stdout
