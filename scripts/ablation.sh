@@ -59,6 +59,7 @@ declare -A FLAGS=(
   [tuned+freq-g]="--preset tuned --freq-init g"  # SineKAN only: frequencies g in every layer
   [tuned+freq-g+lr3e-4]="--preset tuned --freq-init g --learning-rate 3e-4"  # SineKAN only
   [tuned+std0.5]="--preset tuned --max-std 0.5"  # the std bound halved: the bonus holds it there
+  [tuned+max-std0.5]="--preset tuned --max-std 0.5"  # SineKAN: tuned+std0.5 at the bounded mean
   [tuned-reference-init]="--preset tuned --coef-init reference --head-scale 1"  # TruKAN only
   [tuned+kl]="--preset tuned --target-kl 0.05"  # CleanRL's early stop against the falls
   [tuned+lr3e-4]="--preset tuned --learning-rate 3e-4"  # smaller steps against the falls
