@@ -130,6 +130,10 @@ if __name__ == "__main__":
     if command == "fit" and not args:
         fit()
     elif command == "starts" and args:
-        starts(args)
+        try:
+            starts(args)
+        except common.CLI_ERRORS as err:  # not a run directory, or no checkpoint in it
+            raise SystemExit(common.report_error(err))
     else:
-        raise SystemExit("usage: pointmass_probe.py fit | starts RUN_DIR ...")
+        print("error: usage: pointmass_probe.py fit | starts RUN_DIR ...", file=sys.stderr)
+        raise SystemExit(2)
