@@ -522,3 +522,5 @@ def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_r
     import seeds_table
 
     assert seeds_table.table() in page  # PointMass over six seeds
+    long = sorted(str(p) for p in (root / "results" / "pointmass-long").iterdir())
+    assert analyze.results_table(long) in page  # SineKAN's PointMass at three times the steps
