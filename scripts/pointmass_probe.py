@@ -86,7 +86,7 @@ def fit() -> None:
 def starts_rows(run_dir: str, num_starts: int = 256) -> list[str]:
     """One row per seed of a trained PointMass run: its deterministic policy from num_starts."""
     trainer, runner, _ = analyze.load_trained(run_dir)
-    module, cfg = analyze.run_module(Path(run_dir)), trainer.cfg
+    module, cfg = common.algorithm_module(trainer), trainer.cfg
     env = common.make_env(cfg.task, num_starts)
 
     @jax.jit
@@ -104,15 +104,14 @@ def starts_rows(run_dir: str, num_starts: int = 256) -> list[str]:
                                      env.episode_length)
         return start, total
 
+    def mean_of(x):
+        return f"{x.mean():.3f}" if x.size else "-"
+
     rows = []
     for seed in range(cfg.num_seeds):
         start, total = jax.device_get(episodes(common.seed_slice(runner.params, seed)["actor"],
                                                common.seed_slice(runner.obs_stats, seed)))
         reached = total > 100
-
-        def mean_of(x):
-            return f"{x.mean():.3f}" if x.size else "-"
-
         rows.append(f"| {trainer.model}, {run_dir} | {cfg.seed + seed} | {total.mean():.1f} | "
                     f"{reached.mean():.2f} | {mean_of(start[reached])} | {mean_of(start[~reached])} |")
     return rows
