@@ -34,9 +34,9 @@ BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate":
         "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
         "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
 CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": {**BRAX, "tanh_mean": True}}
-# tuned's network part: first actions near 0, hidden layers that see the input (docs/tuning.md)
-PRESETS = common.merge_presets(CORE_PRESETS, {"tuned": {"head_scale": 0.01,
-                                                        "amplitude_init": "fan-in"}})
+# tuned's network part: first actions near 0, hidden layers that see the input, low frequencies
+PRESETS = common.merge_presets(CORE_PRESETS, {"tuned": {
+    "head_scale": 0.01, "amplitude_init": "fan-in", "freq_init": "low"}})
 
 _flag = common.flag  # a field with its --help text
 
@@ -93,8 +93,7 @@ class Config:
     value_params: int = _flag(38_000, "target value parameter count for the automatic width")
     hidden: int | None = _flag(None, "hidden width (default: chosen to fit the two targets)")
     # --- network flags (SineKAN) -------------------------------------------------------------
-    grid: int = _flag(5, "sine terms per edge (frequencies per layer); 5, the paper's grid "
-                         "for all models (the SineKAN code's default is 8)")
+    grid: int = _flag(5, "sine terms per edge (frequencies per layer); 5, the paper's (the code's: 8)")
     layer_norm: bool = _flag(False, "LayerNorm before every SineKAN layer (off as in the "
                                     "SineKAN code and the paper's baseline)")
     head_scale: float = _flag(1.0, "the actor's output layer times this at init: 1 as the SineKAN "
@@ -103,9 +102,10 @@ class Config:
                                 "layers nearly blind to the input), or / g / sqrt(fan_in), an "
                                 "MLP's input sensitivity (docs/tuning.md)",
                                 choices=("fan-out", "fan-in"))
-    freq_init: str = _flag("reference", "frequencies at init: g in the first layer, g / (G+1) "
-                           "after as the SineKAN code (later sines nearly constant over the "
-                           "inputs), or g in every layer (docs/tuning.md)", choices=("reference", "g"))
+    freq_init: str = _flag("reference", "frequencies at init: g in the first layer, g / (G+1) after "
+                           "as the SineKAN code (later sines nearly flat over the inputs), g in "
+                           "every layer, or low: g / (G+1) in every layer (docs/tuning.md)",
+                           choices=("reference", "g", "low"))
 
     def resolved(self) -> "Config":
         """Fill the per-task defaults that were left unset."""
@@ -208,14 +208,14 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
 
 def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, first: bool,
                scale: float = 1.0) -> dict:
-    """As the SineKAN code: frequencies g (first layer) or g / (G+1) (--freq-init g: g); amplitudes
-    one draw per edge, N(0, 0.4^2) in the first layer and U(-1, 1) after, / g / fan_out
-    (--amplitude-init fan-in: / g / sqrt(fan_in)); bias 1 / fan_out; both times scale (--head-scale)."""
+    """As the SineKAN code: frequencies g in the first layer, g / (G+1) after (--freq-init g: g,
+    low: g / (G+1) in all); amplitudes one draw per edge, N(0, 0.4^2) first, U(-1, 1) after, / g /
+    fan_out (--amplitude-init fan-in: / g / sqrt(fan_in)); bias 1 / fan_out; both times scale."""
     g, shape = jnp.arange(1, cfg.grid + 1, dtype=jnp.float32), (fan_in, fan_out, 1)
     draw = (0.4 * jax.random.normal(key, shape) if first
             else jax.random.uniform(key, shape, minval=-1.0, maxval=1.0))
     norm = fan_out if cfg.amplitude_init == "fan-out" else fan_in ** 0.5
-    freq = g if first or cfg.freq_init == "g" else g / (cfg.grid + 1)
+    freq = g if cfg.freq_init in ({"reference", "g"} if first else {"g"}) else g / (cfg.grid + 1)
     layer = {"freq": freq, "amplitude": draw / g / norm * scale,
              "bias": jnp.full(fan_out, scale / fan_out)}
     if cfg.layer_norm:

@@ -56,6 +56,7 @@ declare -A FLAGS=(
   [tuned-ent-head]="--preset tuned --ent-coef 0.002 --head-scale 1 --amplitude-init fan-out"
   [tuned-fan-out]="--preset tuned --amplitude-init fan-out"  # SineKAN only: the code's amplitudes
   [tuned-ent-fan-out]="--preset tuned --ent-coef 0.002 --amplitude-init fan-out"  # SineKAN only
+  [tuned-freq-low]="--preset tuned --freq-init reference"  # SineKAN: the code's frequencies
   [tuned+freq-g]="--preset tuned --freq-init g"  # SineKAN only: frequencies g in every layer
   [tuned+freq-g+lr3e-4]="--preset tuned --freq-init g --learning-rate 3e-4"  # SineKAN only
   [tuned+freq-g+kl]="--preset tuned --freq-init g --target-kl 0.05"  # SineKAN only
@@ -88,6 +89,11 @@ UNBOUNDED_MEAN=(tuned-gamma tuned-epochs tuned-ent tuned-ent5e-3 tuned-head tune
                 tuned-fan-out tuned-ent-fan-out tuned+std0.5 tuned-reference-init tuned+kl
                 tuned+lr3e-4 tuned+lr3e-3 tuned+squash tuned-rewards tuned+zeta tuned+zeta+rollout
                 tuned+zeta+rollout+floor)
+# SineKAN's cells of these settings ran before tuned set its --freq-init low, so they keep the
+# SineKAN code's frequencies: compare them with tuned-freq-low (the tuned grid until then).
+REFERENCE_FREQ=(tuned-tanh-mean tuned-ent tuned-head tuned-ent-head tuned-fan-out tuned-ent-fan-out
+                tuned+max-std0.5 tuned+kl tuned+lr3e-4 tuned+lr3e-3 tuned+squash tuned+grad-clip
+                tuned+ln)
 declare -A FILE=([mlp]=rpo_mlp.py [trukan-fixed]=rpo_trukan.py [kan]=rpo_kan.py
                  [sinekan]=rpo_sinekan.py [trukan-learnable]="rpo_trukan.py --learnable-knots")
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
@@ -100,6 +106,8 @@ for setting in "${@:-${!FLAGS[@]}}"; do
     if [[ $model == mlp && " ${HIDDEN_WIDTHS[*]} " == *" $setting "* ]]; then
       flags+=" --widths hidden"; fi
     if [[ " ${UNBOUNDED_MEAN[*]} " == *" $setting "* ]]; then flags+=" --no-tanh-mean"; fi
+    if [[ $model == sinekan && " ${REFERENCE_FREQ[*]} " == *" $setting "* ]]; then
+      flags+=" --freq-init reference"; fi
     if [ -n "${DRY_RUN:-}" ]; then echo "${FILE[$model]} --task $task $SIZE $flags --run-dir $dir"; continue; fi
     if grep -qs "\"env_steps\": $STEPS," "$dir/metrics.jsonl"; then echo "$dir: finished"
     elif [ -f "$dir/checkpoint.npz" ]; then $PY ${FILE[$model]%% *} --resume "$dir"

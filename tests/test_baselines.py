@@ -94,6 +94,13 @@ def test_sinekan_forward_matches_a_direct_numpy_evaluation():
     np.testing.assert_allclose(later_g["freq"], np.arange(1, 6))
     chex.assert_trees_all_close({k: v for k, v in later_g.items() if k != "freq"},
                                 {k: v for k, v in later.items() if k != "freq"})
+    low = dataclasses.replace(cfg, freq_init="low")  # the later layers' g / (G+1) in the first too
+    first_low = rpo_sinekan.init_layer(jax.random.PRNGKey(2), 4, 3, low, first=True)
+    np.testing.assert_allclose(first_low["freq"], np.arange(1, 6) / 6, rtol=1e-6)
+    chex.assert_trees_all_close({k: v for k, v in first_low.items() if k != "freq"},
+                                {k: v for k, v in layer.items() if k != "freq"})
+    later_low = rpo_sinekan.init_layer(jax.random.PRNGKey(2), 4, 3, low, first=False)
+    chex.assert_trees_all_close(later_low, later)
 
 
 def test_sinekan_sine_and_its_derivative_match_numpy_sin_and_cos():
