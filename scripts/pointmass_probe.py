@@ -34,8 +34,9 @@ import rpo_sinekan  # noqa: E402
 import rpo_trukan  # noqa: E402
 
 MODELS = ((rpo_mlp, []), (rpo_trukan, []), (rpo_kan, []), (rpo_sinekan, []),
-          (rpo_sinekan, ["--freq-init", "g"]), (rpo_sinekan, ["--amplitude-init", "fan-out"]),
-          (rpo_sinekan, ["--layer-norm"]))
+          (rpo_sinekan, ["--freq-init", "reference"]), (rpo_sinekan, ["--freq-init", "g"]),
+          (rpo_sinekan, ["--freq-init", "reference", "--amplitude-init", "fan-out"]),
+          (rpo_sinekan, ["--freq-init", "reference", "--layer-norm"]))
 REPORT_AT = (0, 100, 250, 500, 1000)
 
 

@@ -21,6 +21,8 @@ SEEDS = ROOT / "results/pointmass-seeds"
 # "reference init, FLAGS" is `--preset tuned --coef-init reference --head-scale 1 FLAGS` (TruKAN's
 # rows that ran before tuned set its fan-in init). The KANs' tuned rows but `--preset tuned` ran
 # before tuned set --tanh-mean: "--no-tanh-mean" marks the unbounded mean (the grid until then).
+# SineKAN's rows but `--preset tuned` ran before tuned set its --freq-init low, with the SineKAN
+# code's frequencies (`--freq-init reference`).
 ROWS = {
     "Brax PPO": ([f"results/cpu/brax_ppo-PointMass-s{s}" for s in range(3)],
                  [f"{SEEDS}/brax_ppo-s{s}" for s in (3, 4, 5)]),
@@ -78,7 +80,9 @@ ROWS = {
     "KAN, `--preset tuned --ent-coef 0.002`": (["results/ablation/tuned-ent/kan-PointMass"],
                                                [f"{SEEDS}/kan-tuned-ent-s3"]),
     "SineKAN, `--preset tuned`": (["results/cpu-tuned/sinekan-PointMass"],
-                                  [f"{SEEDS}/sinekan-tuned+tanh-mean-s3"]),
+                                  [f"{SEEDS}/sinekan-tuned+freq-low-s3"]),
+    "SineKAN, `--preset tuned --freq-init reference`": (
+        ["results/ablation/tuned-freq-low/sinekan-PointMass"], [f"{SEEDS}/sinekan-tuned+tanh-mean-s3"]),
     "SineKAN, `--preset tuned --no-tanh-mean`": (
         ["results/ablation/tuned-tanh-mean/sinekan-PointMass"], [f"{SEEDS}/sinekan-tuned-s3"]),
     "SineKAN, `--preset tuned --learning-rate 3e-4`": (
