@@ -76,12 +76,10 @@ class VecEnv:
     """N playground envs stepped together with auto-reset and an episode time limit.
 
     Playground's DM Control envs terminate only on NaN physics, so episodes normally end by
-    truncation at `episode_length` steps. The k-th env to finish since the last `refill` (the
-    trainer refills once per rollout) restarts from entry k of a pool of pool_size fresh
-    `env.reset`s, each with its own key; more finishers reuse the pool in order (make_env sizes
-    it at twice the expected finishes plus 8). So resets cost pool_size `env.reset`s per refill,
-    not a batched reset of all N envs at every step where one finishes (some DM Control resets
-    step the physics hundreds of times).
+    truncation at `episode_length` steps. The k-th env to finish since the last `refill` (once
+    per rollout) restarts from entry k of a pool of pool_size fresh `env.reset`s (reused in
+    order past its end): pool_size resets per refill, not a batched reset of all N envs at every
+    step where one finishes (some DM Control resets step the physics hundreds of times).
     """
 
     name: str
@@ -151,12 +149,6 @@ class VecEnv:
             return jax.vmap(_traced_once(self.env.reset))(jax.random.split(key, count))
 
 
-def fresh_start_pool_size(num_envs: int, refill_every: int, episode_length: int) -> int:
-    """Twice the episodes expected to end between refills (each env ends one every
-    episode_length steps), plus 8 for the spread of a staggered batch."""
-    return math.ceil(2 * num_envs * refill_every / episode_length) + 8
-
-
 def make_env(task: str, num_envs: int, impl: str = "jax",
              episode_length: int = EPISODE_LENGTH, refill_every: int = 1) -> VecEnv:
     """The vectorised env for `task` (stand/walk/run or any playground DM Control name): impl
@@ -165,9 +157,11 @@ def make_env(task: str, num_envs: int, impl: str = "jax",
     if num_envs <= 0:
         raise ValueError(f"num_envs must be positive, got {num_envs}")
     name = resolve_task(task)
+    # twice the episodes expected to end between refills (each env ends one every
+    # episode_length steps), plus 8 for the spread of a staggered batch
+    pool_size = math.ceil(2 * num_envs * refill_every / episode_length) + 8
     return VecEnv(name=name, env=_playground_env(name, impl), num_envs=num_envs,
-                  episode_length=episode_length,
-                  pool_size=fresh_start_pool_size(num_envs, refill_every, episode_length))
+                  episode_length=episode_length, pool_size=pool_size)
 
 
 @functools.cache
@@ -267,20 +261,15 @@ PolicyFn = Callable[[Any, jax.Array, jax.Array], jax.Array]  # (params, obs, key
 
 
 def make_evaluator(env: VecEnv, policy_fn: PolicyFn) -> Callable[[Any, jax.Array], dict]:
-    """A jitted `evaluate(params, key)` running one episode in each of env.num_envs envs.
-
-    Each episode runs until it terminates or reaches env.episode_length steps; the result
-    holds mean/std/min/max episode return and mean episode length, and under "episode" the
-    first env's raw observations and qpos at every step with its length (what `edges` and
-    `video` look at: recording them costs no extra program, a few kB per evaluation).
-    """
+    """A jitted `evaluate(params, key)`: one episode in each of env.num_envs envs, to its
+    termination or env.episode_length steps. It returns mean/std/min/max episode return, mean
+    episode length and, under "episode", the first env's raw observations and qpos at every
+    step with its length (for edges and video: no extra program, a few kB per evaluation)."""
 
     def evaluate(params: Any, key: jax.Array) -> dict:
         key, reset_key = jax.random.split(key)
-        inner = env.fresh_states(reset_key, env.num_envs)
-        alive = jnp.ones(env.num_envs, bool)
-        totals = jnp.zeros(env.num_envs)
-        lengths = jnp.zeros(env.num_envs, jnp.int32)
+        n = env.num_envs
+        start = (env.fresh_states(reset_key, n), jnp.ones(n, bool), jnp.zeros(n), jnp.zeros(n, jnp.int32))
 
         def step(carry, step_key):
             inner, alive, totals, lengths = carry
@@ -294,8 +283,7 @@ def make_evaluator(env: VecEnv, policy_fn: PolicyFn) -> Callable[[Any, jax.Array
             return (inner, alive, totals, lengths), seen
 
         step_keys = jax.random.split(key, env.episode_length)
-        (_, _, totals, lengths), (obs, qpos) = jax.lax.scan(
-            step, (inner, alive, totals, lengths), step_keys)
+        (_, _, totals, lengths), (obs, qpos) = jax.lax.scan(step, start, step_keys)
         return {"episode": {"obs": obs, "qpos": qpos, "length": lengths[0]},
                 "eval_return_mean": totals.mean(), "eval_return_std": totals.std(),
                 "eval_return_min": totals.min(), "eval_return_max": totals.max(),
@@ -340,9 +328,8 @@ def append_metrics(run_dir: str | os.PathLike, record: dict) -> None:
 def write_metrics(run_dir: str | os.PathLike, records: list[dict]) -> None:
     """Replace RUN_DIR/metrics.jsonl with these records, atomically (used on resume)."""
     path = Path(run_dir) / "metrics.jsonl"
-    lines = "".join(_metrics_line(r) for r in records)
     tmp = path.with_suffix(".jsonl.tmp")
-    tmp.write_text(lines)
+    tmp.write_text("".join(_metrics_line(r) for r in records))
     os.replace(tmp, path)
 
 
@@ -362,9 +349,7 @@ def plain(value: Any) -> Any:
     if isinstance(value, (str, bool, type(None))):
         return value
     array = np.asarray(value)
-    if array.ndim == 0:
-        return array.item()
-    return array.tolist()
+    return array.item() if array.ndim == 0 else array.tolist()
 
 
 class Progress:
@@ -377,19 +362,14 @@ class Progress:
     def line(self, env_steps: int, records: list[dict]) -> str:
         """records: one eval record per seed. With one seed the ± is the spread of its
         evaluation episodes; with several it is the spread of the seeds' mean returns."""
-        sps = self.sps(env_steps)
+        sps, returns = self.sps(env_steps), np.array([r["eval_return_mean"] for r in records])
         # no steps yet (the step-0 eval, Brax PPO's first eval): no rate, no ETA
         eta = format_seconds((self.total_steps - env_steps) * self.num_seeds / sps) if sps > 0 else "?"
-        pct = 100.0 * env_steps / self.total_steps
-        returns = np.array([r["eval_return_mean"] for r in records])
-        if len(records) == 1:
-            spread = f"± {records[0].get('eval_return_std', 0.0):.2f} over episodes"
-        else:
-            spread = f"± {returns.std():.2f} over {len(records)} seeds"
-        steps, rate = f"steps {env_steps:>12,}", f"{sps:>9,.0f} SPS"
-        if self.num_seeds > 1:
-            steps, rate = steps + " per seed", rate + f" over {self.num_seeds} seeds"
-        return f"[{pct:5.1f}%] {steps} | {rate} | ETA {eta} | eval return {returns.mean():8.2f} {spread}"
+        spread = (f"± {records[0].get('eval_return_std', 0.0):.2f} over episodes" if len(records) == 1
+                  else f"± {returns.std():.2f} over {len(records)} seeds")
+        per_seed, over = (" per seed", f" over {self.num_seeds} seeds") if self.num_seeds > 1 else ("", "")
+        return (f"[{100.0 * env_steps / self.total_steps:5.1f}%] steps {env_steps:>12,}{per_seed} | "
+                f"{sps:>9,.0f} SPS{over} | ETA {eta} | eval return {returns.mean():8.2f} {spread}")
 
     def sps(self, env_steps: int) -> float:
         """Env steps per second, summed over the seeds, since the start (or the resume)."""
@@ -398,8 +378,7 @@ class Progress:
 
 
 def format_seconds(seconds: float) -> str:
-    seconds = max(0, int(round(seconds)))
-    hours, rest = divmod(seconds, 3600)
+    hours, rest = divmod(max(0, int(round(seconds))), 3600)
     minutes, secs = divmod(rest, 60)
     return f"{hours}h{minutes:02d}m{secs:02d}s" if hours else f"{minutes}m{secs:02d}s"
 
@@ -503,13 +482,10 @@ def save_checkpoint(path: str | os.PathLike, tree: Any, meta: dict) -> None:
 
 
 def load_checkpoint(path: str | os.PathLike, like: Any) -> tuple[Any, dict]:
-    """Read a checkpoint into the structure of `like`; returns (tree, meta).
-
-    `like` is a tree, or a function that builds one, called once the file has been read.
-    MuJoCo states get the saved fields and like's values for the rest (see resume_state).
-    Raises CheckpointError naming the file when it is missing, truncated or corrupt, or
-    when its leaves do not match `like` in names, shapes or dtypes.
-    """
+    """(tree, meta) of a checkpoint read into the structure of `like` (a tree, or a function
+    that builds one, called once the file has been read); MuJoCo states get the saved fields
+    and like's values for the rest (resume_state). CheckpointError, naming the file, when it is
+    missing, truncated or corrupt, or its leaves differ from like's in names, shapes or dtypes."""
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
@@ -548,9 +524,8 @@ def load_run_checkpoint(run_dir: Path, like: Any, model: str) -> tuple[Any, dict
 
 
 # === Run harness =============================================================================
-# The host-side loop every rpo_*.py file hands its Config and make_train to.
-#
-# What it needs of an rpo file (the RPO core's flags, not its network):
+# The host-side loop every rpo_*.py file hands its Config and make_train to. What it needs of
+# an rpo file (the RPO core's flags, not its network):
 # - PRESETS, {name: {flag: value}} (merge_presets), and a frozen Config dataclass whose fields
 #   carry their help text (metadata "help", optionally "choices"), among them the core's task,
 #   preset, seed, num_seeds, total_steps, num_envs, num_eval_envs, eval_every, unroll_length,
@@ -656,23 +631,19 @@ def parse_args(config_cls: type, argv: list[str] | None = None, description: str
                         help="multi-host run: jax.distributed.initialize() first (docs/design.md); "
                              "needs --run-dir or --resume on a filesystem every host sees")
     for field in dataclasses.fields(config_cls):
-        flag = "--" + field.name.replace("_", "-")
         kind = {"int": int, "float": float}.get(str(field.type).split(" ")[0], str)
-        if field.type == "bool":
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction,
-                                default=field.default, help=field.metadata["help"])
-        else:
-            parser.add_argument(flag, type=kind, default=field.default,
-                                choices=field.metadata.get("choices"), help=field.metadata["help"])
+        how = ({"action": argparse.BooleanOptionalAction} if field.type == "bool" else
+               {"type": kind, "choices": field.metadata.get("choices")})
+        parser.add_argument("--" + field.name.replace("_", "-"), default=field.default,
+                            help=field.metadata["help"], **how)
     if presets:
         chosen, _ = parser.parse_known_args(argv)  # first pass: which preset
         parser.set_defaults(**presets[chosen.preset])
     args = vars(parser.parse_args(argv))
     resume, distributed = args.pop("resume"), args.pop("distributed")
-    given = {name for name in args
-             if any(a.split("=")[0] in ("--" + name.replace("_", "-"),
-                                        "--no-" + name.replace("_", "-")) for a in argv)}
-    return config_cls(**args), {name: args[name] for name in given}, resume, distributed
+    flags = {a.split("=")[0].replace("--no-", "--", 1) for a in argv}  # --no-X gives X too
+    given = {name: value for name, value in args.items() if "--" + name.replace("_", "-") in flags}
+    return config_cls(**args), given, resume, distributed
 
 
 # Flags that may differ when a run is resumed: where it lives and how long it goes on.
@@ -709,11 +680,6 @@ def run_config(trainer: Any) -> dict:
             "preset_flags": module.PRESETS[trainer.cfg.preset]}
 
 
-def default_run_dir(trainer: Any) -> str:
-    cfg = trainer.cfg
-    return f"runs/{trainer.model.lower()}-{cfg.task}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-
-
 def check_finite(metrics: dict, runner: Any, env_steps: int, run_dir: Path) -> None:
     """Stop the run, naming the step and what went bad, before anything is saved."""
     bad = sorted(k for k, v in metrics.items() if not np.isfinite(v).all())
@@ -738,20 +704,17 @@ def seed_sharding(cfg: Any, runner: Any) -> tuple[Any, Any]:
         one = jax.sharding.SingleDeviceSharding(devices[0])
         return jax.tree_util.tree_map(lambda _: one, runner), one
     mesh = jax.sharding.Mesh(np.array(devices), ("devices",))
-    spec = jax.sharding.PartitionSpec
-    replicated = jax.sharding.NamedSharding(mesh, spec())
-    all_replicated = jax.tree_util.tree_map(lambda _: replicated, runner)
+    by_seed, by_env, replicated = (jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(*axes))
+                                   for axes in (("devices",), (None, "devices"), ()))
     if cfg.num_seeds % len(devices) == 0:
-        split = jax.sharding.NamedSharding(mesh, spec("devices"))
-        return jax.tree_util.tree_map(lambda _: split, runner), replicated
+        return jax.tree_util.tree_map(lambda _: by_seed, runner), replicated
     if cfg.num_seeds == 1 and cfg.num_envs % len(devices) == 0:
-        by_env = jax.sharding.NamedSharding(mesh, spec(None, "devices"))
-
         def env_leaf(x):  # (seed, env, ...) leaves are split on the env axis
             return by_env if x.ndim >= 2 and x.shape[1] == cfg.num_envs else replicated
 
-        return all_replicated._replace(env_state=jax.tree_util.tree_map(env_leaf, runner.env_state),
-                                       obs=env_leaf(runner.obs)), replicated
+        on_envs = {"env_state": jax.tree_util.tree_map(env_leaf, runner.env_state),
+                   "obs": env_leaf(runner.obs)}  # the rest (params, optimiser, keys) replicated
+        return jax.tree_util.tree_map(lambda _: replicated, runner)._replace(**on_envs), replicated
     raise ValueError(f"--num-seeds {cfg.num_seeds} and --num-envs {cfg.num_envs} cannot be "
                      f"split over {len(devices)} devices")
 
@@ -789,14 +752,12 @@ class RunLog:
 
     def __init__(self, trainer: Any, run_dir: Path, config: dict, history: list[dict],
                  evaluate: Callable, sharding: Any, compile_seconds: float, start: float):
-        cfg = trainer.cfg
-        self.cfg, self.run_dir, self.config, self.history = cfg, run_dir, config, history
-        self.evaluate, self.sharding = evaluate, sharding
-        self.compile_seconds, self.start = compile_seconds, start
-        self.writes = is_main_process()
+        cfg = self.cfg = trainer.cfg
+        self.run_dir, self.config, self.history, self.evaluate = run_dir, config, history, evaluate
+        self.sharding, self.compile_seconds, self.start = sharding, compile_seconds, start
+        self.writes, self.episode, self.runner = is_main_process(), None, None
         done = history[-1]["env_steps"] if history else 0
         self.progress = Progress(num_chunks(cfg) * steps_per_chunk(cfg), done, cfg.num_seeds)
-        self.episode, self.runner = None, None
 
     def log(self, *args, **kwargs) -> None:
         if self.writes:
@@ -844,9 +805,10 @@ def open_run(trainer: Any, resume: bool) -> tuple[Any, Path, dict, list[dict]]:
             write_metrics(run_dir, meta["metrics"])
         return runner, run_dir, config, meta["metrics"]
     runner = init_runners(trainer)
-    if is_main_process():
-        return runner, create_run_dir(cfg.run_dir or default_run_dir(trainer), config), config, []
-    return runner, Path(cfg.run_dir), config, []
+    if not is_main_process():
+        return runner, Path(cfg.run_dir), config, []
+    name = f"runs/{trainer.model.lower()}-{cfg.task}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return runner, create_run_dir(cfg.run_dir or name, config), config, []
 
 
 def header_lines(trainer: Any, config: dict, run_dir: Path, done_chunks: int | None) -> list[str]:
@@ -892,17 +854,13 @@ def finish_run(trainer: Any, run: RunLog) -> None:
 
 
 def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
-    """The Python loop between evaluations: train a chunk, evaluate, checkpoint, log.
-
-    All seeds run in one jitted program (vmap). With resume, the run continues from
-    RUN_DIR/checkpoint.npz (params, optimiser states, normalisers, env states, rngs and
-    metrics so far), so it ends exactly as if uninterrupted. In a multi-host run every
-    process computes and process 0 alone writes files and console lines.
-    """
-    # JAX numbers a program's private functions by what its in-memory trace caches hold, and
-    # the persistent compilation cache keys on those names (jax-ml/jax#38828): from empty
-    # caches, a second run in one process (a test, a notebook) lowers to the same programs as
-    # the first and reuses their compiled code instead of compiling them again.
+    """The Python loop between evaluations: train a chunk, evaluate, checkpoint, log. All seeds
+    run in one jitted program (vmap). With resume, the run continues from RUN_DIR/checkpoint.npz
+    (params, optimiser states, normalisers, env states, rngs, metrics so far) and ends exactly as
+    if uninterrupted. Every process computes; process 0 alone writes files and console lines."""
+    # The persistent compilation cache keys on the names JAX gives a program's private
+    # functions, which count what its in-memory trace caches hold (jax-ml/jax#38828): from empty
+    # caches a second run in one process (a test, a notebook) reuses the first's compiled code.
     jax.clear_caches()
     runner, run_dir, config, history = open_run(trainer, resume)
     done_chunks = history[-1]["env_steps"] // steps_per_chunk(trainer.cfg) if history else 0
@@ -972,22 +930,11 @@ def aggregate(curves: list[tuple[np.ndarray, np.ndarray]]):
     return steps, stacked.mean(0), stacked.min(0), stacked.max(0)
 
 
-def episode_range(records: list[dict], length: int) -> tuple[np.ndarray, np.ndarray]:
-    """The (min, max) return over the evaluation episodes of a one-seed run's first `length`
-    evals (the mean where a record has no min/max)."""
-    records = records[:length]
-    low = [r.get("eval_return_min", r["eval_return_mean"]) for r in records]
-    high = [r.get("eval_return_max", r["eval_return_mean"]) for r in records]
-    return np.array(low, float), np.array(high, float)
-
-
 def pyplot():
     """matplotlib.pyplot on the Agg backend: pictures are files, no display is needed."""
     import matplotlib
-
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
     return plt
 
 
@@ -995,8 +942,9 @@ def draw_curve(ax: Any, model: str, curves: list, records: list[dict]) -> None:
     """One model's curve: the mean over its seeds' curves, shaded over their min-max; one
     seed's (its records) shaded over its evaluation episodes' min-max instead."""
     steps, mean, low, high = aggregate(curves)
-    if len(curves) == 1:
-        low, high = episode_range(records, len(steps))
+    if len(curves) == 1:  # (the mean where a record has no min/max)
+        low, high = (np.array([r.get(f"eval_return_{end}", r["eval_return_mean"])
+                               for r in records[:len(steps)]], float) for end in ("min", "max"))
     label = f"{model}: {seeds_text(len(curves))}, min-max over "
     line, = ax.plot(steps / 1e6, mean, label=label + ("seeds" if len(curves) > 1 else "episodes"))
     ax.fill_between(steps / 1e6, low, high, color=line.get_color(), alpha=0.2)
@@ -1067,9 +1015,7 @@ def edge_curves(module: Any, actor: dict, stats: ObsStats, obs: jax.Array, cfg: 
 def edge_knots(curves: dict, name: str, i: int, o: int) -> np.ndarray | None:
     """The knots of edge (i, o): shared (I, K) or per output (I, O, K); None if none."""
     knots = curves.get(name)
-    if knots is None:
-        return None
-    return knots[i] if knots.ndim == 2 else knots[i, o]
+    return None if knots is None else knots[i] if knots.ndim == 2 else knots[i, o]
 
 
 def plot_edges(curves: dict, out: str | os.PathLike, title: str, top: int = 16) -> None:
@@ -1083,14 +1029,13 @@ def plot_edges(curves: dict, out: str | os.PathLike, title: str, top: int = 16) 
     rows = -(-len(order) // cols)
     fig = plt.figure(figsize=(3 * cols + 6, 2.4 * rows + 0.6), layout="constrained")
     left, right = fig.subfigures(1, 2, width_ratios=[3 * cols, 6])
-    axes = np.atleast_1d(left.subplots(rows, cols, squeeze=False)).ravel()
+    axes = left.subplots(rows, cols, squeeze=False).ravel()
     for ax, flat in zip(axes, order):
         i, o = np.unravel_index(flat, importance.shape)
         ax.plot(curves["grid"][:, i], curves["phi"][:, i, o], color="C0")
         hist = ax.twinx()
         hist.hist(curves["inputs"][:, i], bins=30, color="0.6", alpha=0.5)
-        hist.set_ylim(0, hist.get_ylim()[1] * 4)  # the histogram fills the lowest quarter
-        hist.set_yticks([])
+        hist.set(ylim=(0, hist.get_ylim()[1] * 4), yticks=[])  # it fills the lowest quarter
         knots, initial = (edge_knots(curves, name, i, o) for name in ("knots", "initial_knots"))
         moved = initial is not None and not np.allclose(knots, initial)
         for marks, style in ((knots, "--"), (initial if moved else None, ":")):

@@ -259,9 +259,16 @@ def test_a_one_seed_curve_is_shaded_over_its_evaluation_episodes(tmp_path):
     records = [{**r, "eval_return_min": r["eval_return_mean"] - 3, "eval_return_max":
                 r["eval_return_mean"] + 4} for r in common.read_metrics(tmp_path / "a")]
     common.write_metrics(tmp_path / "a", records)
-    low, high = common.episode_range(common.read_metrics(tmp_path / "a"), 5)
-    np.testing.assert_allclose(low, 10.0 * np.arange(1, 6) - 3)
-    np.testing.assert_allclose(high, 10.0 * np.arange(1, 6) + 4)
+    config, records = common.run_records(tmp_path / "a")
+    fig, ax = common.pyplot().subplots()
+    common.draw_curve(ax, config["model"], common.seed_curves(records), records)
+    shade = ax.collections[0].get_paths()[0].vertices  # fill_between's outline: (x, y) points
+    steps = np.array([r["env_steps"] for r in records]) / 1e6
+    assert set(np.round(shade[:, 0], 9)) == set(np.round(steps, 9))
+    for x, r in zip(steps, records):
+        at_x = shade[np.isclose(shade[:, 0], x), 1]
+        np.testing.assert_allclose([at_x.min(), at_x.max()],
+                                   [r["eval_return_mean"] - 3, r["eval_return_mean"] + 4])
     common.plot_learning_curve(tmp_path / "a", tmp_path / "one.png")
     assert (tmp_path / "one.png").stat().st_size > 10_000 and metrics.exists()
 
@@ -351,6 +358,23 @@ def test_bad_analysis_input_is_one_error_line_and_exit_2_as_in_training(args, me
         code = exit_info.code
     lines = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0]
+
+
+def test_common_imports_no_analysis_and_keeps_its_functions_short():
+    # issue 31: common.py is the ground floor (analyze.py imports it, never the other way) and
+    # reads top-down in short steps
+    import ast
+
+    tree = ast.parse(Path(common.__file__).read_text())
+    imported = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
+                for alias in node.names}
+    imported |= {node.module.split(".")[0] for node in ast.walk(tree)
+                 if isinstance(node, ast.ImportFrom) and node.module}
+    assert not imported & {"analyze", "brax_ppo", "bench", "rpo_trukan", "rpo_kan", "rpo_sinekan",
+                           "rpo_mlp"}, imported
+    lengths = {node.name: node.end_lineno - node.lineno + 1 for node in ast.walk(tree)
+               if isinstance(node, ast.FunctionDef)}
+    assert max(lengths.values()) <= 60, sorted(lengths.items(), key=lambda item: -item[1])[:3]
 
 
 def test_an_rpo_file_and_common_copied_alone_train_and_draw_their_pictures(tmp_path, trukan_run):
