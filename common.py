@@ -44,7 +44,6 @@ def resolve_task(task: str) -> str:
     if task in HUMANOID_TASKS:
         return HUMANOID_TASKS[task]
     from mujoco_playground import registry  # only for the other names: a slow first import
-
     names = tuple(registry.dm_control_suite.ALL_ENVS)
     if task in names:
         return task
@@ -169,13 +168,11 @@ def _playground_env(name: str, impl: str) -> Any:
     """The playground env, loaded once per process: a run's training and evaluation VecEnvs
     share it, and so the one trace of its reset and step (_traced_once)."""
     from mujoco_playground import registry
-
     env = registry.load(name, config_overrides={"impl": impl})
     if jax.process_count() > 1:
         # mjx.put_model puts the model on jax.devices()[0], which on every process but 0 is
         # another host's device (--distributed): put it on this host's own device instead.
         from mujoco import mjx
-
         env._mjx_model = mjx.put_model(env.mj_model, impl=impl, device=jax.local_devices()[0])
     return env
 
@@ -420,7 +417,6 @@ def fetch(tree: Any) -> Any:
     if jax.process_count() == 1:
         return jax.device_get(tree)
     from jax.experimental import multihost_utils
-
     return multihost_utils.process_allgather(tree, tiled=True)
 
 
@@ -441,7 +437,6 @@ MJX_STATE_FIELDS = ("time", "qpos", "qvel", "act", "history", "plugin_state", "q
 
 def _is_mjx_data(x: Any) -> bool:
     from mujoco import mjx
-
     return isinstance(x, mjx.Data)
 
 
@@ -463,9 +458,7 @@ def save_checkpoint(path: str | os.PathLike, tree: Any, meta: dict) -> None:
     """Write a pytree of arrays (MuJoCo states as their resume_state) plus a JSON-able dict to
     one .npz file, atomically: a temporary file beside it, flushed to disk and renamed over
     `path`, so a kill at any moment leaves the previous file intact."""
-    path = Path(path)
-    tree = resume_state(tree)
-    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    path, leaves = Path(path), jax.tree_util.tree_flatten_with_path(resume_state(tree))[0]
     arrays = {f"leaf{i}": np.asarray(leaf) for i, (_, leaf) in enumerate(leaves)}
     names = [jax.tree_util.keystr(key_path) for key_path, _ in leaves]
     header = json.dumps({"meta": meta, "leaf_names": names})
@@ -561,8 +554,7 @@ def validate_flags(cfg: Any) -> None:
     own flags are each rpo file's validate_network)."""
     resolve_task(cfg.task)
     for name in ("num_seeds", "total_steps", "num_envs", "num_eval_envs", "eval_every",
-                 "unroll_length", "num_minibatches", "accumulate", "update_epochs",
-                 "episode_length"):
+                 "unroll_length", "num_minibatches", "accumulate", "update_epochs", "episode_length"):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
     if cfg.batch_size % cfg.num_minibatches:
