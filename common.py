@@ -5,8 +5,7 @@ and truncation flags), observation and reward normalisation, a jitted evaluator,
 harness (CLI from a Config, the eval/checkpoint/log loop, resume, sharding, several hosts),
 run directories and logging, atomic checkpoints, and the pictures a run draws at its end
 (the Figure-2-style learning curve, its KAN edge functions). The commands that look at
-finished runs (plot, table, edges, video) are analyze.py, which imports this file.
-"""
+finished runs (plot, table, edges, video) are analyze.py, which imports this file."""
 
 from __future__ import annotations
 
@@ -47,8 +46,7 @@ def resolve_task(task: str) -> str:
     names = tuple(registry.dm_control_suite.ALL_ENVS)
     if task in names:
         return task
-    valid = ", ".join(list(HUMANOID_TASKS) + list(names))
-    raise ValueError(f"unknown task {task!r}; valid tasks: {valid}")
+    raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join([*HUMANOID_TASKS, *names])}")
 
 
 class EnvState(NamedTuple):
@@ -102,9 +100,8 @@ class VecEnv:
         number of steps, so envs are spread over the episode instead of in lockstep."""
         key, reset_key, stagger_key = jax.random.split(key, 3)
         inner = self.fresh_states(reset_key, self.num_envs)
-        t = jnp.zeros(self.num_envs, jnp.int32)
-        if stagger:
-            t = jax.random.randint(stagger_key, (self.num_envs,), 0, self.episode_length)
+        t = (jax.random.randint(stagger_key, (self.num_envs,), 0, self.episode_length) if stagger
+             else jnp.zeros(self.num_envs, jnp.int32))
         state = EnvState(inner, t, jnp.zeros(self.num_envs), key, None, None)
         return self.refill(state), _finite(inner.obs)
 
@@ -370,8 +367,7 @@ class Progress:
 
     def sps(self, env_steps: int) -> float:
         """Env steps per second, summed over the seeds, since the start (or the resume)."""
-        done = (env_steps - self.start_step) * self.num_seeds
-        return done / max(time.time() - self.start_time, 1e-9)
+        return (env_steps - self.start_step) * self.num_seeds / max(time.time() - self.start_time, 1e-9)
 
 
 def format_seconds(seconds: float) -> str:
@@ -490,8 +486,7 @@ def load_checkpoint(path: str | os.PathLike, like: Any) -> tuple[Any, dict]:
         raise CheckpointError(f"checkpoint {path} is truncated or corrupt ({err})") from err
 
     full = like() if callable(like) else like
-    like = resume_state(full)
-    expected, treedef = jax.tree_util.tree_flatten_with_path(like)
+    expected, treedef = jax.tree_util.tree_flatten_with_path(resume_state(full))
     names = [jax.tree_util.keystr(key_path) for key_path, _ in expected]
     if names != header["leaf_names"]:
         raise CheckpointError(f"checkpoint {path} holds a different tree than expected "
@@ -595,8 +590,7 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def merge_presets(core: dict[str, dict], network: dict[str, dict]) -> dict[str, dict]:
-    """Each preset's core flags (the same in every rpo file) plus what it sets in one file's
-    network."""
+    """Each preset's core flags (the same in every rpo file) plus what it sets in a network."""
     return {name: {**values, **network.get(name, {})} for name, values in core.items()}
 
 
