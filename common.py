@@ -356,7 +356,8 @@ class Progress:
     def line(self, env_steps: int, records: list[dict]) -> str:
         """records: one eval record per seed. With one seed the ± is the spread of its
         evaluation episodes; with several it is the spread of the seeds' mean returns."""
-        sps, returns = self.sps(env_steps), np.array([r["eval_return_mean"] for r in records])
+        sps = self.sps(env_steps)
+        returns = np.array([r["eval_return_mean"] for r in records])
         # no steps yet (the step-0 eval, Brax PPO's first eval): no rate, no ETA
         eta = format_seconds((self.total_steps - env_steps) * self.num_seeds / sps) if sps > 0 else "?"
         spread = (f"± {records[0].get('eval_return_std', 0.0):.2f} over episodes" if len(records) == 1
@@ -454,7 +455,8 @@ def save_checkpoint(path: str | os.PathLike, tree: Any, meta: dict) -> None:
     """Write a pytree of arrays (MuJoCo states as their resume_state) plus a JSON-able dict to
     one .npz file, atomically: a temporary file beside it, flushed to disk and renamed over
     `path`, so a kill at any moment leaves the previous file intact."""
-    path, leaves = Path(path), jax.tree_util.tree_flatten_with_path(resume_state(tree))[0]
+    path = Path(path)
+    leaves = jax.tree_util.tree_flatten_with_path(resume_state(tree))[0]
     arrays = {f"leaf{i}": np.asarray(leaf) for i, (_, leaf) in enumerate(leaves)}
     names = [jax.tree_util.keystr(key_path) for key_path, _ in leaves]
     header = json.dumps({"meta": meta, "leaf_names": names})
@@ -928,9 +930,10 @@ def draw_curve(ax: Any, model: str, curves: list, records: list[dict]) -> None:
     """One model's curve: the mean over its seeds' curves, shaded over their min-max; one
     seed's (its records) shaded over its evaluation episodes' min-max instead."""
     steps, mean, low, high = aggregate(curves)
-    if len(curves) == 1:  # (the mean where a record has no min/max)
-        low, high = (np.array([r.get(f"eval_return_{end}", r["eval_return_mean"])
-                               for r in records[:len(steps)]], float) for end in ("min", "max"))
+    if len(curves) == 1:  # the mean where a record has no min/max
+        seen = records[:len(steps)]
+        low = np.array([r.get("eval_return_min", r["eval_return_mean"]) for r in seen], float)
+        high = np.array([r.get("eval_return_max", r["eval_return_mean"]) for r in seen], float)
     label = f"{model}: {seeds_text(len(curves))}, min-max over "
     line, = ax.plot(steps / 1e6, mean, label=label + ("seeds" if len(curves) > 1 else "episodes"))
     ax.fill_between(steps / 1e6, low, high, color=line.get_color(), alpha=0.2)
@@ -1001,7 +1004,9 @@ def edge_curves(module: Any, actor: dict, stats: ObsStats, obs: jax.Array, cfg: 
 def edge_knots(curves: dict, name: str, i: int, o: int) -> np.ndarray | None:
     """The knots of edge (i, o): shared (I, K) or per output (I, O, K); None if none."""
     knots = curves.get(name)
-    return None if knots is None else knots[i] if knots.ndim == 2 else knots[i, o]
+    if knots is None:
+        return None
+    return knots[i] if knots.ndim == 2 else knots[i, o]
 
 
 def plot_edges(curves: dict, out: str | os.PathLike, title: str, top: int = 16) -> None:

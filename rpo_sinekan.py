@@ -215,7 +215,7 @@ def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, first: bo
     draw = (0.4 * jax.random.normal(key, shape) if first
             else jax.random.uniform(key, shape, minval=-1.0, maxval=1.0))
     norm = fan_out if cfg.amplitude_init == "fan-out" else fan_in ** 0.5
-    freq = g if cfg.freq_init in ({"reference", "g"} if first else {"g"}) else g / (cfg.grid + 1)
+    freq = g if cfg.freq_init == "g" or (first and cfg.freq_init == "reference") else g / (cfg.grid + 1)
     layer = {"freq": freq, "amplitude": draw / g / norm * scale,
              "bias": jnp.full(fan_out, scale / fan_out)}
     if cfg.layer_norm:

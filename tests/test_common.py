@@ -1,5 +1,6 @@
 """common.py: env wrapper, evaluator, run directory, checkpoints, plot, bad input."""
 
+import ast
 import dataclasses
 import json
 import os
@@ -363,8 +364,6 @@ def test_bad_analysis_input_is_one_error_line_and_exit_2_as_in_training(args, me
 def test_common_imports_no_analysis_and_keeps_its_functions_short():
     # issue 31: common.py is the ground floor (analyze.py imports it, never the other way) and
     # reads top-down in short steps
-    import ast
-
     tree = ast.parse(Path(common.__file__).read_text())
     imported = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
                 for alias in node.names}
