@@ -74,12 +74,34 @@ def plot_runs(run_dirs: list[str], out: str) -> None:
     plt.close(fig)
 
 
-def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
+def run_commit(config: dict) -> str:
+    """The short commit a run's config.json records (+dirty where its tracked files had
+    changes), or "not recorded" for a run older than the provenance block."""
+    source = config.get("provenance", {})
+    commit = source.get("commit", "not recorded")
+    if len(commit) == 40:
+        commit = commit[:7] + ("+dirty" if source.get("dirty") else "")
+    return commit
+
+
+def cell_commits(run_dirs: list[str]) -> dict[tuple[str, str], str]:
+    """{(task, model): the commits its runs ran at, joined}."""
+    commits: dict[tuple[str, str], set[str]] = {}
+    for run_dir in run_dirs:
+        config = common.read_run_config(Path(run_dir))
+        key = (config.get("task", "?"), config.get("model", "?"))
+        commits.setdefault(key, set()).add(run_commit(config))
+    return {key: " + ".join(sorted(values)) for key, values in commits.items()}
+
+
+def results_table(run_dirs: list[str], paper_grid: bool = False, commits: bool = False) -> str:
     """A markdown table per task, a row per model: eval return at the last eval and at each
     seed's peak (mean over seeds, min - max over them), seeds, steps reached (at which every
-    seed has an eval), training steps/s, wall time and the cards that ran it. With
-    paper_grid, the paper's cells that have no run say "not run yet"."""
+    seed has an eval), training steps/s, wall time and the cards that ran it (and with
+    commits, the commits). With paper_grid, the paper's cells that have no run say "not run
+    yet"."""
     runs = load_runs(run_dirs)
+    commit_of = cell_commits(run_dirs) if commits else {}
     curves = cell_curves(runs)
     cells = set(curves)
     if paper_grid:
@@ -88,12 +110,13 @@ def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
         cells.add(("walk", "Brax-PPO"))  # brax_ppo.py: Playground's own PPO on HumanoidWalk
     tables = []
     for task in sorted({task for task, _ in cells}, key=task_order):
+        columns = ["model", "last eval return", "peak eval return", "seeds", "steps reached",
+                   "train steps/s", "wall time", "card"] + (["commit"] if commits else [])
         lines = [f"#### {common.HUMANOID_TASKS.get(task, task)}", "",
-                 "| model | last eval return | peak eval return | seeds | steps reached | "
-                 "train steps/s | wall time | card |", "| --- |" + " --- |" * 7]
+                 "| " + " | ".join(columns) + " |", "| --- |" + " --- |" * (len(columns) - 1)]
         for model in sorted(model for cell_task, model in cells if cell_task == task):
             if (task, model) not in curves:
-                lines.append(f"| {model} |{' not run yet |' * 7}")
+                lines.append(f"| {model} |{' not run yet |' * (len(columns) - 1)}")
                 continue
             seeds = curves[(task, model)]
             steps = common.aggregate(seeds)[0]
@@ -103,7 +126,8 @@ def results_table(run_dirs: list[str], paper_grid: bool = False) -> str:
                          f"{len(seeds)} | {steps[-1] / 1e6:.2f}M | "
                          f"{_train_rate(runs[(task, model)])} | "
                          f"{_wall_time(runs[(task, model)])} | "
-                         f"{run_cards(runs[(task, model)]) or 'not recorded'} |")
+                         f"{run_cards(runs[(task, model)]) or 'not recorded'} |"
+                         + (f" {commit_of[(task, model)]} |" if commits else ""))
         tables.append("\n".join(lines))
     return "\n\n".join(tables)
 
@@ -240,7 +264,7 @@ def plot_command(args: argparse.Namespace) -> str:
 def table_command(args: argparse.Namespace) -> str:
     if not (args.run_dirs or args.paper_grid):
         raise ValueError("table needs run directories (or --paper-grid)")
-    return results_table(args.run_dirs, args.paper_grid)
+    return results_table(args.run_dirs, args.paper_grid, args.commits)
 
 
 def edges_command(args: argparse.Namespace) -> str:
@@ -286,6 +310,8 @@ def make_parser() -> argparse.ArgumentParser:
     table.add_argument("run_dirs", nargs="*", help="run directories with config.json and metrics.jsonl")
     table.add_argument("--paper-grid", action="store_true",
                        help="also list the paper's tasks x models that have no run (not run yet)")
+    table.add_argument("--commits", action="store_true",
+                       help="add a column with the commit each cell's runs ran at (provenance)")
     table.set_defaults(run=table_command)
     edges = commands.add_parser("edges", help="the actor's first-layer edge functions of a run "
                                               "(KAN models) as a PNG")

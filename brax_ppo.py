@@ -112,7 +112,8 @@ def main(argv: list[str] | None = None) -> int:
                                                              args.eval_every) + 1
         run_dir = common.create_run_dir(
             args.run_dir or f"runs/brax_ppo-{args.task}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}",
-            {"model": MODEL, "task": args.task, "seed": args.seed, **config.to_dict()})
+            {"model": MODEL, "task": args.task, "seed": args.seed, **config.to_dict(),
+             "provenance": common.provenance(__file__)})
     except (ValueError, FileExistsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

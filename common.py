@@ -13,12 +13,17 @@ import argparse
 import ctypes.util
 import dataclasses
 import functools
+import importlib.metadata
 import json
 import math
 import os
+import platform
+import subprocess
 import sys
 import tempfile
 import time
+import types
+import typing
 import zipfile
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
@@ -305,6 +310,59 @@ def create_run_dir(run_dir: str | os.PathLike, config: dict) -> Path:
     return path
 
 
+# The packages whose versions change what a run computes.
+PROVENANCE_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "playground")
+
+
+def git_state(directory: Path) -> dict:
+    """The commit checked out in `directory` and whether its tracked files differ from it."""
+    def git(*args: str) -> str:
+        done = subprocess.run(["git", "-C", str(directory), *args], capture_output=True,
+                              text=True, timeout=30)
+        if done.returncode:
+            raise OSError(done.stderr.strip())
+        return done.stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):  # no git, or not a checkout
+        return {"commit": "not a git checkout", "dirty": None}
+    return {"commit": commit, "dirty": dirty}
+
+
+def package_version(name: str) -> str:
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def provenance(code_file: str | os.PathLike) -> dict:
+    """Where a run came from: the commit of the checkout holding code_file (dirty: its
+    tracked files had uncommitted changes), the package versions, the backend, the devices
+    and hosts, and the command line of the process."""
+    return {**git_state(Path(code_file).resolve().parent),
+            "packages": {name: package_version(name) for name in PROVENANCE_PACKAGES},
+            "python": platform.python_version(),
+            "backend": jax.default_backend(),
+            "device_kind": jax.devices()[0].device_kind,
+            "device_count": jax.device_count(),
+            "host_count": jax.process_count(),
+            "argv": sys.argv,
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+
+
+def record_resume(run_dir: Path, code_file: str | os.PathLike) -> None:
+    """Add this process's provenance to config.json's "resumed" list (atomically)."""
+    path = run_dir / "config.json"
+    config = json.loads(path.read_text())
+    config.setdefault("resumed", []).append(provenance(code_file))
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
 def read_run_config(run_dir: Path) -> dict:
     """RUN_DIR/config.json: the flags and what run_config derived from them."""
     path = run_dir / "config.json"
@@ -546,6 +604,11 @@ def flag(default, help_text: str, **kwargs):
     return dataclasses.field(default=default, metadata={"help": help_text, **kwargs})
 
 
+def flag_name(field_name: str) -> str:
+    """The command-line spelling of a Config field: num_envs -> --num-envs."""
+    return "--" + field_name.replace("_", "-")
+
+
 def validate_flags(cfg: Any) -> None:
     """ValueError with one clear sentence for shared flags that cannot run (the network's
     own flags are each rpo file's validate_network)."""
@@ -553,7 +616,7 @@ def validate_flags(cfg: Any) -> None:
     for name in ("num_seeds", "total_steps", "num_envs", "num_eval_envs", "eval_every",
                  "unroll_length", "num_minibatches", "accumulate", "update_epochs", "episode_length"):
         if getattr(cfg, name) <= 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
+            raise ValueError(f"{flag_name(name)} must be positive, got {getattr(cfg, name)}")
     if cfg.batch_size % cfg.num_minibatches:
         raise ValueError(f"num_envs x unroll_length = {cfg.batch_size} is not divisible into "
                          f"{cfg.num_minibatches} minibatches")
@@ -590,6 +653,18 @@ class OneLineParser(argparse.ArgumentParser):
     def error(self, message):  # one clear line and exit code 2, no usage dump
         self.exit(2, f"error: {message} (see --help)\n")
 
+    def refuse_abbreviations(self, argv: list[str]) -> None:
+        """An unknown --flag that begins a known one: say which one it abbreviates."""
+        known = [s for action in self._actions for s in action.option_strings]
+        for arg in argv:
+            word = arg.split("=")[0]
+            if not word.startswith("--") or word in known:
+                continue
+            longer = [s for s in known if s.startswith(word)]
+            if longer:
+                self.error(f"{word} is not a flag (abbreviations are refused): write it in full, "
+                           f"e.g. {longer[0]}")
+
 
 def merge_presets(core: dict[str, dict], network: dict[str, dict]) -> dict[str, dict]:
     """Each preset's core flags (the same in every rpo file) plus what it sets in a network."""
@@ -599,38 +674,68 @@ def merge_presets(core: dict[str, dict], network: dict[str, dict]) -> dict[str, 
 def preset_help(presets: dict[str, dict]) -> str:
     """--preset's help text: each preset's name and the flags it sets."""
     def as_flags(values: dict) -> str:
-        return " ".join(f"--{k.replace('_', '-')} {v}" if not isinstance(v, bool) else
-                        f"--{'' if v else 'no-'}{k.replace('_', '-')}" for k, v in values.items())
+        words = []
+        for name, value in values.items():
+            if isinstance(value, bool):
+                words.append(flag_name(name) if value else "--no-" + flag_name(name)[2:])
+            else:
+                words.append(f"{flag_name(name)} {value}")
+        return " ".join(words)
+
     return ("flag values set together, an explicit flag wins; " + "; ".join(
         f"{name}: {as_flags(values) or 'the defaults shown here'}" for name, values in presets.items()))
 
 
-def parse_args(config_cls: type, argv: list[str] | None = None, description: str = "",
-               presets: dict[str, dict] | None = None) -> tuple[Any, dict, str | None, bool]:
-    """(config, the flags given explicitly, --resume RUN_DIR or None, --distributed): one flag
-    per Config field, its help text beside its default. --preset NAME (a Config field) makes
-    presets[NAME]'s values the defaults, so a flag given explicitly still wins."""
-    argv = sys.argv[1:] if argv is None else argv
-    parser = OneLineParser(description=description,
+def field_parser_type(hint: Any) -> type:
+    """The argparse type of a Config field's annotation: int, float, bool or str, with
+    `X | None` read as X (None is only ever a default, never typed on the command line)."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        (hint,) = [arg for arg in typing.get_args(hint) if arg is not type(None)]
+    if hint not in (int, float, bool, str):
+        raise TypeError(f"a Config field must be int, float, bool or str (or X | None), got {hint}")
+    return hint
+
+
+def config_parser(config_cls: type, description: str, defaults: dict) -> argparse.ArgumentParser:
+    """One flag per Config field with its help text; defaults maps field name -> default
+    (argparse.SUPPRESS everywhere: only the flags given appear in the parsed namespace)."""
+    parser = OneLineParser(description=description, allow_abbrev=False,
                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--resume", default=None, metavar="RUN_DIR",
                         help="continue this run from its checkpoint (its saved flags are used)")
     parser.add_argument("--distributed", action="store_true",
                         help="multi-host run: jax.distributed.initialize() first (docs/design.md); "
                              "needs --run-dir or --resume on a filesystem every host sees")
+    hints = typing.get_type_hints(config_cls)
     for field in dataclasses.fields(config_cls):
-        kind = {"int": int, "float": float}.get(str(field.type).split(" ")[0], str)
-        how = ({"action": argparse.BooleanOptionalAction} if field.type == "bool" else
-               {"type": kind, "choices": field.metadata.get("choices")})
-        parser.add_argument("--" + field.name.replace("_", "-"), default=field.default,
+        kind = field_parser_type(hints[field.name])
+        if kind is bool:
+            how = {"action": argparse.BooleanOptionalAction}
+        else:
+            how = {"type": kind, "choices": field.metadata.get("choices")}
+        parser.add_argument(flag_name(field.name), default=defaults[field.name],
                             help=field.metadata["help"], **how)
+    return parser
+
+
+def parse_args(config_cls: type, argv: list[str] | None = None, description: str = "",
+               presets: dict[str, dict] | None = None) -> tuple[Any, dict, str | None, bool]:
+    """(config, the flags given explicitly, --resume RUN_DIR or None, --distributed).
+    --preset NAME (a Config field) makes presets[NAME]'s values the defaults, so a flag given
+    explicitly still wins. Abbreviated flags are refused: argparse would take --total-step
+    for --total-steps, and a resumed run must know exactly which flags were given."""
+    argv = sys.argv[1:] if argv is None else argv
+    defaults = {field.name: field.default for field in dataclasses.fields(config_cls)}
+    parser = config_parser(config_cls, description, defaults)
+    parser.refuse_abbreviations(argv)
     if presets:
         chosen, _ = parser.parse_known_args(argv)  # first pass: which preset
         parser.set_defaults(**presets[chosen.preset])
     args = vars(parser.parse_args(argv))
     resume, distributed = args.pop("resume"), args.pop("distributed")
-    flags = {a.split("=")[0].replace("--no-", "--", 1) for a in argv}  # --no-X gives X too
-    given = {name: value for name, value in args.items() if "--" + name.replace("_", "-") in flags}
+    suppressed = {name: argparse.SUPPRESS for name in defaults}
+    given = vars(config_parser(config_cls, description, suppressed).parse_args(argv))
+    given = {name: args[name] for name in given if name in defaults}  # the resolved values
     return config_cls(**args), given, resume, distributed
 
 
@@ -638,7 +743,7 @@ def parse_args(config_cls: type, argv: list[str] | None = None, description: str
 RESUMABLE_CHANGES = ("run_dir", "total_steps")
 # What config.json holds besides the flags (see run_config).
 DERIVED_KEYS = {"model", "algorithm", "hidden", "policy_params", "value_params", "knot_params",
-                "preset_flags"}
+                "preset_flags", "provenance", "resumed"}
 
 
 def resume_config(config_cls: type, run_dir: Path, overrides: dict) -> tuple[Any, str]:
@@ -652,7 +757,7 @@ def resume_config(config_cls: type, run_dir: Path, overrides: dict) -> tuple[Any
     cfg = config_cls(**{k: saved[k] for k in names if k in saved})
     for name, value in overrides.items():
         if name not in RESUMABLE_CHANGES and value != getattr(cfg, name):
-            raise ValueError(f"--{name.replace('_', '-')} {value} differs from the resumed run's "
+            raise ValueError(f"{flag_name(name)} {value} differs from the resumed run's "
                              f"{getattr(cfg, name)}; only {', '.join(RESUMABLE_CHANGES)} may change")
     cfg = dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if k in RESUMABLE_CHANGES},
                               run_dir=str(run_dir))
@@ -661,11 +766,13 @@ def resume_config(config_cls: type, run_dir: Path, overrides: dict) -> tuple[Any
 
 def run_config(trainer: Any) -> dict:
     """What config.json records: every flag plus the derived model, the rpo file that ran it
-    (for `edges` and `video`), the width, the counts and the flags its preset set."""
+    (for `edges` and `video`), the width, the counts, the flags its preset set and where the
+    run came from (provenance)."""
     module = algorithm_module(trainer)
     return {**dataclasses.asdict(trainer.cfg), "model": trainer.model,
             "algorithm": Path(module.__file__).stem, "hidden": trainer.hidden, **trainer.sizes,
-            "preset_flags": module.PRESETS[trainer.cfg.preset]}
+            "preset_flags": module.PRESETS[trainer.cfg.preset],
+            "provenance": provenance(module.__file__)}
 
 
 def check_finite(metrics: dict, runner: Any, env_steps: int, run_dir: Path) -> None:
@@ -791,6 +898,7 @@ def open_run(trainer: Any, resume: bool) -> tuple[Any, Path, dict, list[dict]]:
         runner, meta = load_run_checkpoint(run_dir, lambda: init_runners(trainer), config["model"])
         if is_main_process():
             write_metrics(run_dir, meta["metrics"])
+            record_resume(run_dir, algorithm_module(trainer).__file__)
         return runner, run_dir, config, meta["metrics"]
     runner = init_runners(trainer)
     if not is_main_process():

@@ -72,13 +72,27 @@ def fresh_runners(module, cfg):
     return common.init_runners(trainer)
 
 
+# The edge curves each run drew into its edges.png, by run directory (trukan_run records them).
+DRAWN_EDGES = {}
+
+
 @pytest.fixture(scope="session")
 def trukan_run(tmp_path_factory):
     """TruKAN-Learnable (hidden 6) at SMALL_RUN: the end-to-end test's TruKAN run, the
     finished run whose edges and video test_edges draws, and the run whose knots
-    test_trukan checks (one compile for all; lr 1e-2 and 2 epochs so the knots move far)."""
-    return train_small(rpo_trukan, tmp_path_factory.mktemp("trukan") / "run", hidden=6,
-                       learnable_knots=True, learning_rate=1e-2, update_epochs=2)
+    test_trukan checks (one compile for all; lr 1e-2 and 2 epochs so the knots move far).
+    The curves its edges.png shows are kept in DRAWN_EDGES."""
+    run_dir = tmp_path_factory.mktemp("trukan") / "run"
+    draw = common.plot_edges
+
+    def draw_and_keep(curves, out, *args, **kwargs):
+        DRAWN_EDGES[Path(out).parent] = curves
+        draw(curves, out, *args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(common, "plot_edges", draw_and_keep)
+        return train_small(rpo_trukan, run_dir, hidden=6, learnable_knots=True,
+                           learning_rate=1e-2, update_epochs=2)
 
 
 @pytest.fixture(scope="session")

@@ -5,7 +5,10 @@ import dataclasses
 import inspect
 import json
 import math
+import subprocess
+import sys
 import types
+from pathlib import Path
 
 import chex
 import jax
@@ -140,10 +143,10 @@ def test_sinekan_head_scale_scales_the_actors_output_layer_only():
     np.testing.assert_allclose(code["layer2"]["bias"], 1 / 4)  # the SineKAN code's init
     for name, leaf in small["layer2"].items():
         np.testing.assert_allclose(leaf, code["layer2"][name] * (0.01 if name != "freq" else 1))
-    chex.assert_trees_all_equal({k: small[k] for k in ("layer0", "layer1")},
-                                {k: code[k] for k in ("layer0", "layer1")})
-    chex.assert_trees_all_equal(*(rpo_sinekan.init_network(key, 4, 1, 85, cfg)
-                                  for cfg in (SINE_CFG, scaled)))  # the critic keeps its init
+    chex.assert_trees_all_close({k: small[k] for k in ("layer0", "layer1")},
+                                {k: code[k] for k in ("layer0", "layer1")}, rtol=1e-6)
+    chex.assert_trees_all_close(*(rpo_sinekan.init_network(key, 4, 1, 85, cfg)
+                                  for cfg in (SINE_CFG, scaled)), rtol=1e-6)  # the critic's init
     mean = rpo_sinekan.policy_mean_std(small, x, scaled)[0]
     assert float(jnp.abs(mean).max()) < 0.05  # near 0, as the MLP's first actions
     with pytest.raises(ValueError, match="head-scale"):
@@ -167,7 +170,8 @@ def test_sinekan_fan_in_amplitude_init_lets_the_hidden_layers_see_the_input():
     for i, (fan_in_i, fan_out_i) in enumerate([(4, 85), (85, 85), (85, 2)]):
         np.testing.assert_allclose(scaled[f"layer{i}"]["amplitude"], code[f"layer{i}"][
             "amplitude"] * fan_out_i / fan_in_i ** 0.5, rtol=1e-6)
-        chex.assert_trees_all_equal(scaled[f"layer{i}"]["bias"], code[f"layer{i}"]["bias"])
+        chex.assert_trees_all_close(scaled[f"layer{i}"]["bias"], code[f"layer{i}"]["bias"],
+                                    rtol=1e-6)
 
 
 def test_baselines_default_to_the_papers_grid_5_without_layer_norm():
@@ -258,6 +262,21 @@ def check_end_to_end(module, cfg, runner, run_dir, printed):
     assert (run_dir / "edges.png").exists() == (module is not rpo_mlp)
     config = json.loads((run_dir / "config.json").read_text())
     assert config["model"] == module.model_name(cfg) and config["algorithm"] == module.__name__
+    check_provenance(config["provenance"], Path(module.__file__).parent)
+
+
+def check_provenance(source, code_dir):
+    """A run in a git checkout records its HEAD (outside one, that it is not in one)."""
+    head = subprocess.run(["git", "-C", str(code_dir), "rev-parse", "HEAD"], capture_output=True,
+                          text=True)
+    expected = head.stdout.strip() if head.returncode == 0 else "not a git checkout"
+    assert source["commit"] == expected
+    assert isinstance(source["dirty"], bool) == (head.returncode == 0)
+    assert set(source["packages"]) == {"jax", "jaxlib", "mujoco", "mujoco-mjx", "playground"}
+    assert source["packages"]["jax"] == jax.__version__
+    assert source["backend"] == jax.default_backend()
+    assert source["device_kind"] == jax.devices()[0].device_kind
+    assert source["host_count"] == 1 and source["argv"] == sys.argv
 
 
 def test_mlp_is_cleanrls_orthogonal_tanh_net_at_the_value_budget():
@@ -326,9 +345,10 @@ def test_seeds_initialise_one_after_another_so_that_no_batch_of_qrs_deadlocks_th
     assert any("f32[256,256]" in line for line in qrs), qrs  # the critic's, one matrix each
     assert not any("[3," in line for line in qrs), qrs  # not a batch of the three seeds
     seeds = common.init_runners(trainer)
-    for s in range(3):  # bit for bit what each seed's own key gives
+    for s in range(3):  # what each seed's own key gives (another program: to rounding)
         single = jax.jit(init)(jax.random.PRNGKey(5 + s))
-        chex.assert_trees_all_equal(jax.tree_util.tree_map(lambda x: x[s], seeds), single)
+        chex.assert_trees_all_close(jax.tree_util.tree_map(lambda x: x[s], seeds), single,
+                                    rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("module", [rpo_trukan, rpo_mlp])

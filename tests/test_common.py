@@ -135,7 +135,7 @@ def test_a_humanoid_checkpoint_holds_only_the_mujoco_state_and_resumes_bit_exact
     resumed, _ = common.load_checkpoint(tmp_path / "ckpt.npz", other)
     # The fields left out keep the other state's values, which the next step recomputes.
     assert not np.allclose(resumed.inner.data.xpos, state.inner.data.xpos)
-    for action in actions[30:]:
+    for action in actions[30:]:  # one compiled program (step) on both: bit for bit
         state, out = step(state, action)
         resumed, resumed_out = step(resumed, action)
         chex.assert_trees_all_equal(resumed_out, out)
@@ -148,7 +148,7 @@ def test_evaluation_is_deterministic_for_a_fixed_key():
     evaluate = common.make_evaluator(env, policy)
     first = evaluate(jnp.float32(2.0), jax.random.PRNGKey(3))
     second = evaluate(jnp.float32(2.0), jax.random.PRNGKey(3))
-    chex.assert_trees_all_equal(first, second)
+    chex.assert_trees_all_equal(first, second)  # one compiled program run twice: bit for bit
     assert float(first["eval_length_mean"]) == 200.0
     assert float(first["eval_return_min"]) <= float(first["eval_return_mean"]) <= float(
         first["eval_return_max"])
@@ -392,6 +392,9 @@ def test_an_rpo_file_and_common_copied_alone_train_and_draw_their_pictures(tmp_p
     assert result.returncode == 0, result.stderr[-2000:]
     for picture in ("learning_curve.png", "edges.png"):
         assert (tmp_path / "run" / picture).stat().st_size > 10_000
+    source = json.loads((tmp_path / "run" / "config.json").read_text())["provenance"]
+    assert (source["commit"], source["dirty"]) == ("not a git checkout", None)
+    assert source["argv"] == ["rpo_trukan.py", *flags, "--run-dir=run"]
 
 
 def test_the_results_page_shows_the_table_of_the_committed_cpu_grid():

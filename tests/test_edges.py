@@ -15,6 +15,8 @@ import rpo_kan
 import rpo_sinekan
 import rpo_trukan
 
+from conftest import DRAWN_EDGES
+
 # A 3-input, 2-output first layer; obs statistics that leave the inputs as they are.
 OBS = np.linspace(-0.9, 0.9, 50)[:, None] * np.array([1.0, -0.5, 0.25])
 IDENTITY = common.init_obs_stats(3)
@@ -99,15 +101,27 @@ def short_run(trukan_run):
 
 
 def test_every_kan_run_ends_with_an_edges_png_and_the_command_draws_one(short_run, tmp_path,
-                                                                         capsys):
+                                                                         capsys, monkeypatch):
     assert (short_run / "edges.png").stat().st_size > 10_000
     out = tmp_path / "edges.png"
     assert analyze.main(["edges", str(short_run), "-o", str(out), "--top", "4"]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
     assert f"wrote {out}" in capsys.readouterr().out
-    # the command replays the run's own last evaluation: the same picture, byte for byte
+    # The command replays the run's own last evaluation: the curves the run drew. Its
+    # evaluation is another compiled program than the run's, so the floats agree to rounding,
+    # not bit for bit. Rounding differences grow along the 1000-step episode: replayed under
+    # another instruction set (XLA_FLAGS=--xla_cpu_max_isa=AVX) its inputs moved by up to
+    # 1.3e-3, the grid, spreads and curves by under 1e-6. Another episode, checkpoint or
+    # normaliser moves them by far more than these tolerances.
+    replayed = []
+    monkeypatch.setattr(common, "plot_edges", lambda curves, *args, **kw: replayed.append(curves))
     assert analyze.main(["edges", str(short_run), "-o", str(tmp_path / "same.png")]) == 0
-    assert (tmp_path / "same.png").read_bytes() == (short_run / "edges.png").read_bytes()
+    drawn = DRAWN_EDGES[short_run]
+    assert set(replayed[0]) == set(drawn)
+    for name in drawn:
+        atol = 5e-2 if name == "inputs" else 1e-4
+        np.testing.assert_allclose(replayed[0][name], drawn[name], rtol=1e-4, atol=atol,
+                                   err_msg=name)
 
 
 def test_video_renders_the_asked_frames_at_the_asked_size(short_run, tmp_path, capsys):

@@ -106,6 +106,37 @@ def test_bad_sizes_and_names_give_one_line_and_exit_2(args, message, capsys, tmp
     assert not (tmp_path / "never").exists()
 
 
+@pytest.mark.parametrize("args, full", [(["--total-step", "10"], "--total-steps"),
+                                        (["--learning-r=0.5"], "--learning-rate"),
+                                        (["--no-clip-val"], "--no-clip-value")])
+def test_an_abbreviated_flag_is_refused_naming_the_full_one(args, full, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        R.main(args)
+    assert exit_info.value.code == 2
+    line = _error_line(capsys)
+    assert "abbreviations are refused" in line and full in line
+
+
+def test_the_given_flags_are_what_was_parsed_in_any_spelling():
+    argv = ["--resume", "x", "--total-steps=500", "--no-clip-value", "--preset", "tuned"]
+    cfg, given, resume, _ = common.parse_args(R.Config, argv, "", R.PRESETS)
+    assert given == {"total_steps": 500, "clip_value": False, "preset": "tuned"} and resume == "x"
+    assert cfg.gamma == R.PRESETS["tuned"]["gamma"] and "gamma" not in given  # the preset's
+
+
+def test_resume_with_more_total_steps_extends_the_run_and_records_the_resume(finished_run,
+                                                                            tmp_path):
+    run_dir = tmp_path / "extended"
+    shutil.copytree(finished_run[0], run_dir)
+    assert R.main(["--resume", str(run_dir), "--total-steps", str(9 * 4096)]) == 0
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["env_steps"] for r in records] == [4096 * i for i in range(10)]
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["total_steps"] == 8 * 4096  # the flags the run started with
+    assert [resume["argv"] for resume in config["resumed"]] == [sys.argv]
+    assert config["resumed"][0]["commit"] == config["provenance"]["commit"]
+
+
 def test_unknown_flag_and_bad_choice_exit_2_with_one_line(capsys):
     for args in (["--bogus", "1"], ["--perturb", "sideways"]):
         with pytest.raises(SystemExit) as exit_info:

@@ -144,8 +144,8 @@ def test_fan_in_coef_init_lets_the_hidden_layers_see_the_input_and_head_scale_th
         np.testing.assert_allclose(small[f"layer{i}"]["coef"], head * scaled[f"layer{i}"]["coef"],
                                    rtol=1e-6)
     critic = R.init_network(key, 4, 1, 63, headed)  # one output: the critic keeps its scale
-    chex.assert_trees_all_equal(critic["layer2"]["coef"], R.init_network(key, 4, 1, 63, fan_in)[
-        "layer2"]["coef"])
+    chex.assert_trees_all_close(critic["layer2"]["coef"], R.init_network(key, 4, 1, 63, fan_in)[
+        "layer2"]["coef"], rtol=1e-6)
 
 
 @pytest.mark.parametrize("norm, layer_norms", [("layernorm", [True, True, True]),
@@ -446,13 +446,16 @@ def test_target_kl_leaves_the_batch_after_the_epoch_that_passed_it(rollout_train
                                                 jax.random.PRNGKey(2))
 
     off, unreached, passed = learn(3, 0.0), learn(3, 1e9), learn(3, 1e-9)
-    chex.assert_trees_all_equal(off[:2], unreached[:2])  # off and a target never reached
+    # Off and a target never reached: the same steps from two compiled programs (the early
+    # stop's selects are in one only), so equal to rounding; a skipped or extra epoch moves
+    # the parameters by ~lr = 1e-2.
+    chex.assert_trees_all_close(off[:2], unreached[:2], rtol=1e-5, atol=1e-6)
     assert float(off[2]["epochs_run"]) == float(unreached[2]["epochs_run"]) == 3
     assert int(off[1].count) == 3 * ROLLOUT.num_minibatches
     # The first epoch's last minibatch already moved the policy: one epoch's AdamW steps, then
     # nothing (split's first key does not depend on the count, so it is the same epoch).
     assert float(passed[2]["epochs_run"]) == 1 and int(passed[1].count) == ROLLOUT.num_minibatches
-    chex.assert_trees_all_equal(passed[:2], learn(1, 0.0)[:2])
+    chex.assert_trees_all_close(passed[:2], learn(1, 0.0)[:2], rtol=1e-5, atol=1e-6)
 
 
 def test_a_truncated_step_bootstraps_from_the_final_obs_not_the_reset_obs(rollout_trainer):
