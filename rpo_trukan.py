@@ -78,7 +78,13 @@ class Config:
     adam_b2: float = _flag(0.99, "AdamW beta2")
     adam_eps: float = _flag(1e-8, "AdamW epsilon")
     weight_decay: float = _flag(1e-4, "decoupled weight decay (on weight tensors, ndim >= 2)")
-    max_grad_norm: float = _flag(0.5, "global gradient-norm clip (0 disables)")
+    max_grad_norm: float = _flag(0.5, "gradient-norm clip (0 disables)")
+    clip_grads: str = _flag("global", "what --max-grad-norm bounds: the norm of both networks' "
+                            "gradients together (PPO, CleanRL) or each network's apart "
+                            "(per-network: the value's scale cannot shrink the policy's step)",
+                            choices=("global", "per-network"))
+    policy_lr_scale: float = _flag(1.0, "the actor's learning rate is --learning-rate x this "
+                                        "(the critic's is --learning-rate)")
     tanh_mean: bool = _flag(False, "policy mean = tanh(network output), in the action range")
     min_std: float = _flag(1e-3, "policy std = min_std + (max_std - min_std) sigmoid(raw)")
     max_std: float = _flag(1.0, "upper bound of the policy std (actions live in [-1, 1])")
@@ -287,6 +293,13 @@ def policy_mean_std(actor: dict, obs: jax.Array, cfg: Config) -> tuple[jax.Array
     return mean, cfg.min_std + (cfg.max_std - cfg.min_std) * jax.nn.sigmoid(raw_std)
 
 
+def approx_kl(logp: jax.Array, logp_old: jax.Array) -> jax.Array:
+    """E[(r - 1) - log r], r = p / p_old: the estimate of KL(old || new) PPO codes log, with
+    log r bounded as in the surrogate (a collapsing std must not make it inf)."""
+    log_ratio = jnp.clip(logp - logp_old, -20.0, 20.0)
+    return (jnp.exp(log_ratio) - 1 - log_ratio).mean()
+
+
 def value_fn(critic: dict, obs: jax.Array, cfg: Config) -> jax.Array:
     return apply_network(critic, obs, cfg)[..., 0]
 
@@ -340,9 +353,8 @@ def clipped_policy_loss(logp, logp_old, advantages, clip_eps):
     ratio = jnp.exp(log_ratio)
     surrogate = jnp.minimum(ratio * advantages,
                             jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps) * advantages)
-    approx_kl = ((ratio - 1) - log_ratio).mean()
     clip_fraction = (jnp.abs(ratio - 1) > clip_eps).mean()
-    return -surrogate.mean(), approx_kl, clip_fraction
+    return -surrogate.mean(), approx_kl(logp, logp_old), clip_fraction
 
 
 def clipped_value_loss(values, values_old, returns, clip_eps):
@@ -360,22 +372,28 @@ class Batch(NamedTuple):
     ret: jax.Array
 
 
-def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config):
-    """Clipped surrogate + clipped value loss - entropy bonus on one minibatch."""
+def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config, probe=None):
+    """Clipped surrogate + clipped value loss - entropy bonus on one minibatch. probe, zeros
+    {"mean", "log_std"} like the policy's (minibatch, act) outputs, is added to its mean and
+    log-std: the loss's gradient with respect to it is the gradient at the distribution."""
     mean, std = policy_mean_std(params["actor"], batch.obs, cfg)
+    if probe is not None:
+        mean, std = mean + probe["mean"], std * jnp.exp(probe["log_std"])
+    # how far the policy itself has moved from the rollout's, whatever RPO's z adds below
+    kl_unperturbed = approx_kl(gaussian_log_prob(batch.action, mean, std), batch.logp_old)
     if cfg.perturb == "update":
         mean = mean + rpo_noise(key, mean.shape, cfg.zeta)
     logp = gaussian_log_prob(batch.action, mean, std)
     advantage = (batch.advantage - batch.advantage.mean()) / (batch.advantage.std() + 1e-8)
-    pg_loss, approx_kl, clip_fraction = clipped_policy_loss(logp, batch.logp_old, advantage,
-                                                            cfg.clip_eps)
+    pg_loss, kl, clip_fraction = clipped_policy_loss(logp, batch.logp_old, advantage, cfg.clip_eps)
     value = value_fn(params["critic"], batch.obs, cfg)
     v_loss = (clipped_value_loss(value, batch.value_old, batch.ret, cfg.clip_eps) if cfg.clip_value
               else 0.5 * ((value - batch.ret) ** 2).mean())
     entropy = policy_entropy(mean, std, jax.random.fold_in(key, 1), cfg).mean()
     loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
     metrics = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy,
-               "approx_kl": approx_kl, "clip_fraction": clip_fraction}
+               "approx_kl": kl, "clip_fraction": clip_fraction, "std": std.mean(0),
+               "kl_unperturbed": kl_unperturbed}
     return loss, metrics
 
 
@@ -409,10 +427,12 @@ def adamw_update(grads, state: AdamState, params, learning_rates, decay_mask, cf
 
 
 def param_groups(params: dict, cfg: Config) -> tuple[Any, Any]:
-    """Per-leaf learning rates (scaled by param_lr_scale) and weight-decay mask: weight
-    tensors (ndim >= 2) decay; biases, LayerNorm and knots (positions, not weights) do not."""
+    """Per-leaf learning rates (scaled by param_lr_scale, and the actor's by policy_lr_scale)
+    and weight-decay mask: weight tensors (ndim >= 2) decay; biases, LayerNorm and knots
+    (positions, not weights) do not."""
     def learning_rate(path, _):
-        return cfg.learning_rate * param_lr_scale(path[-1].key, cfg)
+        network = cfg.policy_lr_scale if path[0].key == "actor" else 1.0
+        return cfg.learning_rate * network * param_lr_scale(path[-1].key, cfg)
 
     def decays(path, p):
         return float(p.ndim >= 2 and path[-1].key not in KNOT_LEAVES)
@@ -422,12 +442,37 @@ def param_groups(params: dict, cfg: Config) -> tuple[Any, Any]:
     return learning_rates, decay_mask
 
 
+def policy_output_metrics(at_policy: dict) -> dict:
+    """From the loss's gradient at each sample's mean and log-std (rpo_loss's probe; leaves
+    (..., act)): std_push, per action dimension minus the derivative of the loss with respect
+    to a shift of every sample's log-std (> 0: a gradient step widens the policy; the
+    Gaussian's entropy bonus adds exactly ent_coef), and std_grad_share, the log-std's part of
+    the squared norm of that gradient."""
+    mean_part, std_part = (jnp.sum(at_policy[k] ** 2) for k in ("mean", "log_std"))
+    dims = tuple(range(at_policy["log_std"].ndim - 1))
+    return {"std_push": -at_policy["log_std"].sum(dims),
+            "std_grad_share": std_part / (mean_part + std_part + 1e-30)}
+
+
+def global_norm(tree: Any) -> jax.Array:
+    return jnp.sqrt(sum(jnp.sum(g ** 2) for g in jax.tree_util.tree_leaves(tree)))
+
+
 def clip_by_global_norm(grads: Any, max_norm: float) -> tuple[Any, jax.Array]:
-    norm = jnp.sqrt(sum(jnp.sum(g ** 2) for g in jax.tree_util.tree_leaves(grads)))
+    norm = global_norm(grads)
     if max_norm <= 0:
         return grads, norm
     scale = jnp.minimum(1.0, max_norm / (norm + 1e-6))
     return jax.tree_util.tree_map(lambda g: g * scale, grads), norm
+
+
+def clip_gradients(grads: dict, cfg: Config) -> tuple[dict, jax.Array]:
+    """(grads clipped as --clip-grads says, the global norm before the clip)."""
+    if cfg.clip_grads == "global":
+        return clip_by_global_norm(grads, cfg.max_grad_norm)
+    actor, _ = clip_by_global_norm(grads["actor"], cfg.max_grad_norm)
+    critic, _ = clip_by_global_norm(grads["critic"], cfg.max_grad_norm)
+    return {"actor": actor, "critic": critic}, global_norm(grads)
 
 
 # === Training loop ===========================================================================
@@ -502,18 +547,24 @@ def make_train(cfg: Config) -> Trainer:
         params, opt_state = carry
         batches, keys = minibatches  # (accumulate, minibatch, ...), (accumulate, 2)
 
-        def accumulated_loss(params):
+        def accumulated_loss(params, probe):
             # The accumulated minibatches side by side (vmap) and one backward pass: the same
             # gradient as summing them one after another, in one wide GPU pass instead of a loop.
-            losses, metrics = jax.vmap(lambda b, k: rpo_loss(params, b, k, cfg))(batches, keys)
+            losses, metrics = jax.vmap(lambda b, k, p: rpo_loss(params, b, k, cfg, p))(
+                batches, keys, probe)
             return losses.mean(), metrics
 
-        grads, metrics = jax.grad(accumulated_loss, has_aux=True)(params)
-        grads, grad_norm = clip_by_global_norm(grads, cfg.max_grad_norm)
+        zeros = jnp.zeros(batches.action.shape)
+        (grads, at_policy), metrics = jax.grad(accumulated_loss, argnums=(0, 1), has_aux=True)(
+            params, {"mean": zeros, "log_std": zeros})
+        metrics = jax.tree_util.tree_map(lambda x: x.mean(0), metrics)  # over the accumulated
+        metrics.update(policy_output_metrics(at_policy),
+                       grad_norm_policy=global_norm(grads["actor"]),
+                       grad_norm_value=global_norm(grads["critic"]))
+        grads, metrics["grad_norm"] = clip_gradients(grads, cfg)
         learning_rates, decay_mask = param_groups(params, cfg)
         params, opt_state = adamw_update(grads, opt_state, params, learning_rates, decay_mask, cfg)
-        metrics = jax.tree_util.tree_map(jnp.mean, metrics)
-        return (params, opt_state), {**metrics, "grad_norm": grad_norm}
+        return (params, opt_state), metrics
 
     def update_epoch(carry, key):
         batch, params, opt_state, stopped = carry
@@ -557,12 +608,25 @@ def make_train(cfg: Config) -> Trainer:
         runner = runner._replace(key=key, obs_stats=common.update_obs_stats(stats, traj.obs))
         return runner, batch, metrics
 
+    def batch_kl(actor: dict, batch: Batch) -> jax.Array:
+        """approx-KL of the unperturbed policy `actor` from the rollout's, over the batch."""
+        mean, std = policy_mean_std(actor, batch.obs, cfg)
+        return approx_kl(gaussian_log_prob(batch.action, mean, std), batch.logp_old)
+
     def learn(params: dict, opt_state: AdamState, batch: Batch, key: jax.Array):
         """update_epochs passes of minibatch AdamW steps over one collected batch."""
         (_, params, opt_state, _), metrics = jax.lax.scan(
             update_epoch, (batch, params, opt_state, jnp.array(False)),
             jax.random.split(key, cfg.update_epochs))
-        return params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics)
+        epochs_run = metrics.pop("epochs_run").mean()
+        kl_last = batch_kl(params["actor"], batch)
+        # After one pass: measured on the minibatch the second pass starts with, before its step
+        # (a 1 / num_minibatches sample of the batch, as a full pass costs a forward per epoch).
+        kl_unperturbed = metrics.pop("kl_unperturbed")  # (epochs, minibatch steps)
+        kl_first = kl_unperturbed[1, 0] if cfg.update_epochs > 1 else kl_last
+        metrics = jax.tree_util.tree_map(lambda x: x.mean((0, 1)), metrics)  # epochs, minibatches
+        metrics.update(epochs_run=epochs_run, kl_first_epoch=kl_first, kl_last_epoch=kl_last)
+        return params, opt_state, metrics
 
     def train_iteration(runner: RunnerState, _):
         key, learn_key = jax.random.split(runner.key)
@@ -572,8 +636,10 @@ def make_train(cfg: Config) -> Trainer:
 
     def train_chunk(runner: RunnerState):
         runner, metrics = jax.lax.scan(train_iteration, runner, None, cfg.iterations_per_chunk)
-        episodes, returns = metrics.pop("episodes").sum(), metrics.pop("episode_return_sum").sum()
-        return runner, {**jax.tree_util.tree_map(jnp.mean, metrics), "train_episodes": episodes,
+        episodes = metrics.pop("episodes").sum()
+        returns = metrics.pop("episode_return_sum").sum()
+        metrics = jax.tree_util.tree_map(lambda x: x.mean(0), metrics)  # over the iterations
+        return runner, {**metrics, "train_episodes": episodes,
                         "train_episode_return": returns / jnp.maximum(episodes, 1)}
 
     def deterministic_policy(policy, obs, _key):

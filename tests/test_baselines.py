@@ -190,7 +190,8 @@ def test_parameter_counts_fit_the_paper_budgets(module):
 CORE = ["network_sizes", "choose_hidden", "policy_mean_std", "value_fn", "gaussian_log_prob",
         "to_action", "policy_entropy", "rpo_noise", "gae_advantages", "clipped_policy_loss",
         "clipped_value_loss", "Batch", "rpo_loss", "AdamState", "adamw_init", "adamw_update",
-        "param_groups", "clip_by_global_norm", "RunnerState", "Transition", "Trainer",
+        "param_groups", "clip_by_global_norm", "clip_gradients", "global_norm", "approx_kl",
+        "policy_output_metrics", "RunnerState", "Transition", "Trainer",
         "make_train", "main"]
 
 

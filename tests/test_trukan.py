@@ -203,6 +203,32 @@ def test_adamw_matches_optax_with_two_groups_and_weight_decay():
     chex.assert_trees_all_close(ours, ref_params, rtol=1e-6, atol=1e-6)
 
 
+def test_policy_lr_scale_scales_the_actors_rates_only():
+    cfg = dataclasses.replace(CFG, learning_rate=1e-3, policy_lr_scale=0.25, learnable_knots=True)
+    params = {"actor": R.init_network(jax.random.PRNGKey(0), 3, 4, 5, cfg),
+              "critic": R.init_network(jax.random.PRNGKey(1), 3, 1, 5, cfg)}
+    rates = R.param_groups(params, cfg)[0]
+    assert float(rates["actor"]["layer0"]["coef"]) == pytest.approx(2.5e-4)
+    assert float(rates["actor"]["layer0"]["knot_logits"]) == pytest.approx(2.5e-5)  # knots: / 10
+    assert float(rates["critic"]["layer2"]["coef"]) == pytest.approx(1e-3)
+    assert float(rates["critic"]["layer0"]["knot_logits"]) == pytest.approx(1e-4)
+
+
+@pytest.mark.parametrize("how", ["global", "per-network"])
+def test_clip_gradients_bounds_the_global_norm_or_each_networks(how):
+    cfg = dataclasses.replace(CFG, max_grad_norm=1.0, clip_grads=how)
+    grads = {"actor": {"w": jnp.full((4,), 0.25)},  # norm 0.5: under the bound alone
+             "critic": {"w": jnp.full((4,), 2.0)}}  # norm 4
+    clipped, norm = R.clip_gradients(grads, cfg)
+    np.testing.assert_allclose(norm, np.hypot(0.5, 4.0), rtol=1e-6)  # the norm before the clip
+    if how == "global":  # one scale for both: the policy's step shrinks with the value's
+        np.testing.assert_allclose(R.global_norm(clipped), 1.0, rtol=1e-5)
+        np.testing.assert_allclose(clipped["actor"]["w"], 0.25 / np.hypot(0.5, 4.0), rtol=1e-5)
+    else:  # the policy keeps its step, the value is bounded alone
+        np.testing.assert_allclose(clipped["actor"]["w"], 0.25, rtol=1e-6)
+        np.testing.assert_allclose(R.global_norm(clipped["critic"]), 1.0, rtol=1e-5)
+
+
 def numpy_gae(rewards, values, next_values, terminated, truncated, gamma, lam):
     T, N = rewards.shape
     advantages = np.zeros((T, N))
@@ -456,6 +482,68 @@ def test_target_kl_leaves_the_batch_after_the_epoch_that_passed_it(rollout_train
     # nothing (split's first key does not depend on the count, so it is the same epoch).
     assert float(passed[2]["epochs_run"]) == 1 and int(passed[1].count) == ROLLOUT.num_minibatches
     chex.assert_trees_all_close(passed[:2], learn(1, 0.0)[:2], rtol=1e-5, atol=1e-6)
+
+
+def test_learn_logs_the_kl_after_the_first_and_last_epoch_and_each_networks_gradient(
+        rollout_trainer):
+    trainer, collect, runner = rollout_trainer
+    _, batch, _ = collect(runner)
+
+    def learn(learning_rate, epochs, minibatches=ROLLOUT.num_minibatches):
+        cfg = dataclasses.replace(trainer.cfg, update_epochs=epochs, learning_rate=learning_rate,
+                                  max_grad_norm=0.0, num_minibatches=minibatches)
+        return jax.jit(R.make_train(cfg).learn)(runner.params, runner.opt_state, batch,
+                                                jax.random.PRNGKey(2))
+
+    params, _, metrics = learn(1e-2, 3)
+    mean, std = R.policy_mean_std(params["actor"], batch.obs, trainer.cfg)
+    log_ratio = R.gaussian_log_prob(batch.action, mean, std) - batch.logp_old
+    last = np.mean(np.expm1(log_ratio) - log_ratio)  # the final policy against the rollout's
+    np.testing.assert_allclose(metrics["kl_last_epoch"], last, rtol=1e-4, atol=1e-9)
+    assert float(metrics["kl_last_epoch"]) > 0 and float(metrics["kl_first_epoch"]) > 0
+    assert "kl_unperturbed" not in metrics
+    # with the whole batch as one minibatch the first pass's KL is measured on all of it
+    whole = learn(1e-2, 3, minibatches=1)[2]
+    np.testing.assert_allclose(whole["kl_first_epoch"], learn(1e-2, 1, minibatches=1)[2][
+        "kl_last_epoch"], rtol=1e-4)
+    assert float(learn(0.0, 3)[2]["kl_last_epoch"]) < 1e-6  # nothing moved (rounding: ~1e-9)
+    # the policy's and the value's gradients are the two parts of the global norm (no clip;
+    # one AdamW step, as a mean over steps would not keep the identity)
+    one_step = learn(1e-2, 1, minibatches=1)[2]
+    np.testing.assert_allclose(np.hypot(one_step["grad_norm_policy"], one_step["grad_norm_value"]),
+                               one_step["grad_norm"], rtol=1e-5)
+    assert float(one_step["grad_norm_policy"]) > 0 and float(one_step["grad_norm_value"]) > 0
+    chex.assert_shape([metrics["std"], metrics["std_push"]], [(1,), (1,)])
+
+
+def test_std_push_is_the_losss_slope_in_a_shared_log_std_shift_and_the_bonus_gives_ent_coef():
+    cfg = dataclasses.replace(CFG, zeta=0.0, ent_coef=0.01, norm="none")
+    params = {"actor": R.init_network(jax.random.PRNGKey(0), 2, 4, 3, cfg),
+              "critic": R.init_network(jax.random.PRNGKey(1), 2, 1, 3, cfg)}
+    keys = jax.random.split(jax.random.PRNGKey(2), 4)
+    batch = R.Batch(obs=jax.random.normal(keys[0], (16, 2)),
+                    action=jax.random.normal(keys[1], (16, 2)),
+                    logp_old=jax.random.normal(keys[2], (16,)) - 2.0, value_old=jnp.zeros(16),
+                    advantage=jax.random.normal(keys[3], (16,)), ret=jnp.zeros(16))
+    zeros = jnp.zeros((16, 2))
+
+    def loss_at(probe, cfg=cfg, batch=batch):
+        return R.rpo_loss(params, batch, jax.random.PRNGKey(3), cfg, probe)[0]
+
+    at_policy = jax.grad(loss_at)({"mean": zeros, "log_std": zeros})
+    metrics = R.policy_output_metrics(at_policy)
+    for a in range(2):  # central differences of the loss in one dimension's shared shift
+        shift = jnp.zeros((16, 2)).at[:, a].set(1e-2)
+        slope = (loss_at({"mean": zeros, "log_std": shift})
+                 - loss_at({"mean": zeros, "log_std": -shift})) / 2e-2
+        np.testing.assert_allclose(metrics["std_push"][a], -slope, rtol=1e-2, atol=1e-5)
+    assert 0 < float(metrics["std_grad_share"]) < 1
+    # no advantage to follow: only the entropy bonus, which raises each log-std by ent_coef
+    flat = batch._replace(advantage=jnp.ones(16))
+    bonus = R.policy_output_metrics(jax.grad(lambda p: loss_at(p, batch=flat))(
+        {"mean": zeros, "log_std": zeros}))
+    np.testing.assert_allclose(bonus["std_push"], [0.01, 0.01], rtol=1e-5)
+    np.testing.assert_allclose(bonus["std_grad_share"], 1.0, rtol=1e-6)
 
 
 def test_a_truncated_step_bootstraps_from_the_final_obs_not_the_reset_obs(rollout_trainer):

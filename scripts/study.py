@@ -1,0 +1,123 @@
+"""Train the cells of a study: settings (flags on top of the CPU grid's size) x models x tasks.
+
+    python scripts/study.py trust-region                   # every setting, model and task
+    python scripts/study.py trust-region tuned+kl0.03 --models mlp --tasks WalkerWalk
+    python scripts/study.py trust-region --jobs 2          # two cells side by side
+    python scripts/study.py trust-region --first-seed 3    # seeds 3-5, cells named ...-s3
+    python scripts/study.py trust-region --dry-run         # print each cell's command
+
+Each cell is results/STUDY/SETTING/MODEL-TASK[-sN] (config.json, metrics.jsonl; its
+checkpoint is not committed). A finished cell is skipped, an unfinished one resumed from its
+checkpoint, so a study stopped at any point is continued by running the same command. A cell
+is one program of 3 seeds at the grid's size: 64 envs, 307,200 steps, 16 eval episodes every
+61,440 steps. Its table: python analyze.py table --by setting results/STUDY/*/*
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import os
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TOTAL_STEPS = 307_200
+GRID_SIZE = (f"--num-seeds 3 --num-envs 64 --num-eval-envs 16 --total-steps {TOTAL_STEPS} "
+             "--eval-every 61440")
+TASKS = ("PointMass", "CartpoleSwingup", "WalkerWalk")
+MODELS = {"trukan-fixed": "rpo_trukan.py", "trukan-learnable": "rpo_trukan.py --learnable-knots",
+          "kan": "rpo_kan.py", "sinekan": "rpo_sinekan.py", "mlp": "rpo_mlp.py"}
+
+# Each study: {setting: flags}, every setting one change from its first (the reference).
+STUDIES = {
+    # PPO's trust region at the tuned schedule (16 passes over 1,920 samples at lr 1e-3)
+    "trust-region": {
+        "tuned": "--preset tuned",
+        "tuned+kl0.03": "--preset tuned --target-kl 0.03",
+        "tuned+kl0.05": "--preset tuned --target-kl 0.05",
+        # 4x the data per batch, 4 passes over it: each sample fitted 4 times, not 16, in
+        # minibatches of the same 960 samples (so 4x fewer AdamW steps per env step)
+        "tuned+batch4x": "--preset tuned --unroll-length 120 --update-epochs 4 "
+                         "--num-minibatches 8",
+        "tuned+clip-each0.5": "--preset tuned --max-grad-norm 0.5 --clip-grads per-network",
+        "tuned+policy-lr0.3": "--preset tuned --policy-lr-scale 0.3",
+    },
+}
+
+
+def cell_command(results: Path, study: str, setting: str, model: str, task: str,
+                 first_seed: int) -> tuple[Path, list[str]]:
+    """(the cell's directory, the command that trains it from scratch)."""
+    name = f"{model}-{task}" + (f"-s{first_seed}" if first_seed else "")
+    run_dir = results / study / setting / name
+    command = [sys.executable, *shlex.split(MODELS[model]), "--task", task,
+               *shlex.split(GRID_SIZE), "--seed", str(first_seed),
+               *shlex.split(STUDIES[study][setting]), "--run-dir", str(run_dir)]
+    return run_dir, command
+
+
+def finished(run_dir: Path) -> bool:
+    metrics = run_dir / "metrics.jsonl"
+    return metrics.exists() and f'"env_steps": {TOTAL_STEPS},' in metrics.read_text()
+
+
+def train_cell(run_dir: Path, command: list[str]) -> int:
+    """Train (or resume) one cell, each line it prints prefixed with its name."""
+    if finished(run_dir):
+        print(f"{run_dir}: finished", flush=True)
+        return 0
+    if (run_dir / "checkpoint.npz").exists():
+        command = [command[0], command[1], "--resume", str(run_dir)]
+    elif run_dir.exists():  # a start that died before its first checkpoint
+        for path in run_dir.iterdir():
+            path.unlink()
+    label = "/".join(run_dir.parts[-3:])
+    env = {**os.environ, "PYTHONUNBUFFERED": "1",
+           "JAX_COMPILATION_CACHE_DIR": str(ROOT / ".jax_cache")}
+    with subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True) as process:
+        for line in process.stdout:
+            print(f"{label}: {line}", end="", flush=True)
+    return process.returncode
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
+    parser.add_argument("study", choices=sorted(STUDIES))
+    parser.add_argument("settings", nargs="*", help="default: every setting of the study")
+    parser.add_argument("--models", nargs="+", default=["trukan-fixed", "mlp"],
+                        choices=sorted(MODELS))
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS))
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="seeds first-seed .. first-seed + 2 (cells named -sN when N > 0)")
+    parser.add_argument("--jobs", type=int, default=1, help="cells trained side by side")
+    parser.add_argument("--results", type=Path, default=ROOT / "results",
+                        help="where the study's directory goes")
+    parser.add_argument("--dry-run", action="store_true", help="print the commands, train nothing")
+    args = parser.parse_args(argv)
+    unknown = [s for s in args.settings if s not in STUDIES[args.study]]
+    if unknown:
+        parser.error(f"unknown setting(s) {', '.join(unknown)} of {args.study}: "
+                     f"{', '.join(STUDIES[args.study])}")
+    cells = [cell_command(args.results.resolve(), args.study, setting, model, task,
+                          args.first_seed)
+             for setting in args.settings or STUDIES[args.study]
+             for task in args.tasks for model in args.models]
+    if args.dry_run:
+        for _, command in cells:
+            print(shlex.join(command[1:]))
+        return 0
+    with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
+        codes = list(pool.map(lambda cell: train_cell(*cell), cells))
+    failed = [str(run_dir) for (run_dir, _), code in zip(cells, codes) if code]
+    if failed:
+        print(f"error: {len(failed)} cell(s) failed: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
