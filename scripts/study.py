@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--results", type=Path, default=ROOT / "results",
                         help="where the study's directory goes")
     parser.add_argument("--dry-run", action="store_true", help="print the commands, train nothing")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # settings may follow the options
     unknown = [s for s in args.settings if s not in STUDIES[args.study]]
     if unknown:
         parser.error(f"unknown setting(s) {', '.join(unknown)} of {args.study}: "
