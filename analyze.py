@@ -18,7 +18,7 @@ import importlib
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -31,20 +31,33 @@ from common import CheckpointError
 PAPER_MODELS = ("TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN")
 
 
-def load_runs(run_dirs: list[str]) -> dict[tuple[str, str], list[list[dict]]]:
-    """{(task, model): [the metrics records of each run]} from run directories
-    (common.run_records)."""
-    runs: dict[tuple[str, str], list[list[dict]]] = {}
+class Run(NamedTuple):
+    config: dict  # config.json
+    records: list[dict]  # metrics.jsonl
+
+
+def run_setting(run_dir: str) -> str:
+    """A run's setting: the folder holding its directory (results/STUDY/SETTING/CELL)."""
+    return Path(run_dir).resolve().parent.name
+
+
+def load_runs(run_dirs: list[str], by_setting: bool = False) -> dict[tuple[str, str], list[Run]]:
+    """{(task, row): its runs} from run directories (common.run_records): the row is the
+    model, or with by_setting "MODEL, SETTING" (run_setting)."""
+    runs: dict[tuple[str, str], list[Run]] = {}
     for run_dir in run_dirs:
         config, records = common.run_records(run_dir)
-        runs.setdefault((config.get("task", "?"), config.get("model", "?")), []).append(records)
+        row = config.get("model", "?")
+        if by_setting:
+            row = f"{row}, {run_setting(run_dir)}"
+        runs.setdefault((config.get("task", "?"), row), []).append(Run(config, records))
     return runs
 
 
-def cell_curves(runs: dict[tuple[str, str], list[list[dict]]]
+def cell_curves(runs: dict[tuple[str, str], list[Run]]
                 ) -> dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]]:
-    """{(task, model): [(env_steps, eval_return_mean) per run and seed]} from load_runs."""
-    return {key: [curve for run in runs_of_key for curve in common.seed_curves(run)]
+    """{(task, row): [(env_steps, eval_return_mean) per run and seed]} from load_runs."""
+    return {key: [curve for run in runs_of_key for curve in common.seed_curves(run.records)]
             for key, runs_of_key in runs.items()}
 
 
@@ -53,25 +66,60 @@ def task_order(task: str):
     return (order.index(task) if task in order else len(order), task)
 
 
-def plot_runs(run_dirs: list[str], out: str) -> None:
-    """One panel per task, one curve per model (common.draw_curve: the mean over seeds,
-    shaded over their min-max, or over its episodes' for a one-seed curve)."""
-    runs = load_runs(run_dirs)
+def plot_runs(run_dirs: list[str], out: str, by_setting: bool = False) -> None:
+    """One panel per task, one curve per model (or per model and setting): common.draw_curve,
+    the mean over seeds, shaded over their min-max, or over its episodes' for a one-seed
+    curve."""
+    runs = load_runs(run_dirs, by_setting)
     curves, plt = cell_curves(runs), common.pyplot()
     tasks = sorted({task for task, _ in curves}, key=task_order)
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
-        models = sorted(model for curve_task, model in curves if curve_task == task)
-        for model in models:
-            common.draw_curve(ax, model, curves[(task, model)], runs[(task, model)][0])
+    for ax, task in zip(axes[0], tasks, strict=True):
+        rows = sorted(row for curve_task, row in curves if curve_task == task)
+        for row in rows:
+            common.draw_curve(ax, row, curves[(task, row)], runs[(task, row)][0].records)
         title = common.panel_title(task)
-        if len(models) == 1:
-            title = common.panel_title(task, models[0], len(curves[(task, models[0])]))
+        if len(rows) == 1:
+            title = common.panel_title(task, rows[0], len(curves[(task, rows[0])]))
         # the rpo files evaluate the mean action; Brax PPO samples unless --deterministic-eval
         common.finish_axes(ax, title, "eval episode return (RPO: mean action)")
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
+
+
+def mean_and_range(values: list[float]) -> str:
+    mean = f"{np.mean(values):.1f}"
+    return mean if len(values) == 1 else f"{mean} ({min(values):.1f} - {max(values):.1f})"
+
+
+def train_rate(runs: list[Run]) -> str:
+    """Median over eval intervals of env steps per training second (all seeds a program
+    trains together; for Brax PPO, one seed per program, the rate brax_ppo.py logs)."""
+    rates = []
+    for run in runs:
+        seeds = len({r["seed"] for r in run.records})
+        by_step = {r["env_steps"]: r for r in run.records}  # the seeds of one eval share its timing
+        previous = 0
+        for steps, record in sorted(by_step.items()):
+            if record.get("train_seconds"):
+                rates.append(seeds * (steps - previous) / record["train_seconds"])
+            elif "train_seconds" not in record and record.get("sps") and steps:
+                rates.append(record["sps"])
+            previous = steps
+    return f"{np.median(rates):,.0f}" if rates else "not recorded"
+
+
+def wall_time(runs: list[Run]) -> str:
+    """Compile, training and evaluation of every seed: the programs' wall times summed."""
+    times = [max(r["wall_time"] for r in run.records) for run in runs
+             if all("wall_time" in r for r in run.records)]
+    return common.format_seconds(sum(times)) if len(times) == len(runs) else "not recorded"
+
+
+def run_cards(runs: list[Run]) -> str:
+    """The devices named in these runs' metrics records, joined (older runs name none)."""
+    return " + ".join(sorted({r["device"] for run in runs for r in run.records if "device" in r}))
 
 
 def run_commit(config: dict) -> str:
@@ -84,87 +132,81 @@ def run_commit(config: dict) -> str:
     return commit
 
 
-def cell_commits(run_dirs: list[str]) -> dict[tuple[str, str], str]:
-    """{(task, model): the commits its runs ran at, joined}."""
-    commits: dict[tuple[str, str], set[str]] = {}
-    for run_dir in run_dirs:
-        config = common.read_run_config(Path(run_dir))
-        key = (config.get("task", "?"), config.get("model", "?"))
-        commits.setdefault(key, set()).add(run_commit(config))
-    return {key: " + ".join(sorted(values)) for key, values in commits.items()}
+def median_of(name: str, runs: list[Run]) -> str:
+    """The median over every chunk of every seed of a logged training metric."""
+    values = [r[name] for run in runs for r in run.records if r["env_steps"] > 0 and name in r]
+    return f"{np.median(values):.3g}" if values else "not recorded"
 
 
-def results_table(run_dirs: list[str], paper_grid: bool = False, commits: bool = False) -> str:
-    """A markdown table per task, a row per model: eval return at the last eval and at each
-    seed's peak (mean over seeds, min - max over them), seeds, steps reached (at which every
-    seed has an eval), training steps/s, wall time and the cards that ran it (and with
-    commits, the commits). With paper_grid, the paper's cells that have no run say "not run
-    yet"."""
-    runs = load_runs(run_dirs)
-    commit_of = cell_commits(run_dirs) if commits else {}
+def at_the_end(name: str, runs: list[Run]) -> str:
+    """A logged training metric at each seed's last chunk, mean over the seeds."""
+    values = []
+    for run in runs:
+        last = max(r["env_steps"] for r in run.records)
+        values += [r[name] for r in run.records if r["env_steps"] == last and name in r]
+    return f"{np.mean(values):.2f}" if values else "not recorded"
+
+
+def returns_at(seeds: list[tuple[np.ndarray, np.ndarray]]) -> tuple[list[float], list[float]]:
+    """(last, peak) eval return of each seed, at and up to the last eval every seed has."""
+    length = len(common.aggregate(seeds)[0])
+    last = [returns[length - 1] for _, returns in seeds]
+    peak = [returns[:length].max() for _, returns in seeds]
+    return last, peak
+
+
+# The columns `table` can show: name -> (header, text of a cell from its seeds' curves and runs).
+COLUMNS = {
+    "last": ("last eval return", lambda seeds, runs: mean_and_range(returns_at(seeds)[0])),
+    "peak": ("peak eval return", lambda seeds, runs: mean_and_range(returns_at(seeds)[1])),
+    "seeds": ("seeds", lambda seeds, runs: str(len(seeds))),
+    "steps": ("steps reached", lambda seeds, runs: f"{common.aggregate(seeds)[0][-1] / 1e6:.2f}M"),
+    "sps": ("train steps/s", lambda seeds, runs: train_rate(runs)),
+    "wall": ("wall time", lambda seeds, runs: wall_time(runs)),
+    "card": ("card", lambda seeds, runs: run_cards(runs) or "not recorded"),
+    "commit": ("commit", lambda seeds, runs: " + ".join(sorted({run_commit(r.config)
+                                                                for r in runs}))),
+    "kl": ("approx-KL (median)", lambda seeds, runs: median_of("approx_kl", runs)),
+    "kl-last": ("KL after the update (median)",
+                lambda seeds, runs: median_of("kl_last_epoch", runs)),
+    "clip": ("clip fraction (median)", lambda seeds, runs: median_of("clip_fraction", runs)),
+    "entropy": ("entropy at the end", lambda seeds, runs: at_the_end("entropy", runs)),
+}
+DEFAULT_COLUMNS = ("last", "peak", "seeds", "steps", "sps", "wall", "card")
+
+
+def results_table(run_dirs: list[str], paper_grid: bool = False,
+                  columns: tuple[str, ...] = DEFAULT_COLUMNS, by_setting: bool = False) -> str:
+    """A markdown table per task, a row per model (or per model and setting): the COLUMNS
+    asked for, by default the eval return at the last eval and at each seed's peak (mean over
+    seeds, min - max over them), seeds, steps reached (at which every seed has an eval),
+    training steps/s, wall time and the cards that ran it. With paper_grid, the paper's cells
+    that have no run say "not run yet"."""
+    unknown = [name for name in columns if name not in COLUMNS]
+    if unknown:
+        raise ValueError(f"unknown column(s) {', '.join(unknown)}; choose from "
+                         f"{', '.join(COLUMNS)}")
+    runs = load_runs(run_dirs, by_setting)
     curves = cell_curves(runs)
     cells = set(curves)
     if paper_grid:
         cells |= {(task, model) for task in common.HUMANOID_TASKS for model in PAPER_MODELS}
         cells |= {(task, "MLP") for task in common.HUMANOID_TASKS}  # rpo_mlp.py: our control
         cells.add(("walk", "Brax-PPO"))  # brax_ppo.py: Playground's own PPO on HumanoidWalk
+    first = "model, setting" if by_setting else "model"
     tables = []
     for task in sorted({task for task, _ in cells}, key=task_order):
-        columns = ["model", "last eval return", "peak eval return", "seeds", "steps reached",
-                   "train steps/s", "wall time", "card"] + (["commit"] if commits else [])
+        headers = [first] + [COLUMNS[name][0] for name in columns]
         lines = [f"#### {common.HUMANOID_TASKS.get(task, task)}", "",
-                 "| " + " | ".join(columns) + " |", "| --- |" + " --- |" * (len(columns) - 1)]
-        for model in sorted(model for cell_task, model in cells if cell_task == task):
-            if (task, model) not in curves:
-                lines.append(f"| {model} |{' not run yet |' * (len(columns) - 1)}")
+                 "| " + " | ".join(headers) + " |", "| --- |" + " --- |" * len(columns)]
+        for row in sorted(row for cell_task, row in cells if cell_task == task):
+            if (task, row) not in curves:
+                lines.append(f"| {row} |{' not run yet |' * len(columns)}")
                 continue
-            seeds = curves[(task, model)]
-            steps = common.aggregate(seeds)[0]
-            last = [returns[len(steps) - 1] for _, returns in seeds]
-            peak = [returns[:len(steps)].max() for _, returns in seeds]
-            lines.append(f"| {model} | {_mean_and_range(last)} | {_mean_and_range(peak)} | "
-                         f"{len(seeds)} | {steps[-1] / 1e6:.2f}M | "
-                         f"{_train_rate(runs[(task, model)])} | "
-                         f"{_wall_time(runs[(task, model)])} | "
-                         f"{run_cards(runs[(task, model)]) or 'not recorded'} |"
-                         + (f" {commit_of[(task, model)]} |" if commits else ""))
+            texts = [COLUMNS[name][1](curves[(task, row)], runs[(task, row)]) for name in columns]
+            lines.append("| " + " | ".join([row] + texts) + " |")
         tables.append("\n".join(lines))
     return "\n\n".join(tables)
-
-
-def _mean_and_range(values: list[float]) -> str:
-    mean = f"{np.mean(values):.1f}"
-    return mean if len(values) == 1 else f"{mean} ({min(values):.1f} - {max(values):.1f})"
-
-
-def _train_rate(runs_of_key: list[list[dict]]) -> str:
-    """Median over eval intervals of env steps per training second (all seeds a program
-    trains together; for Brax PPO, one seed per program, the rate brax_ppo.py logs)."""
-    rates = []
-    for run in runs_of_key:
-        seeds = len({r["seed"] for r in run})
-        by_step = {r["env_steps"]: r for r in run}  # the seeds of one eval share its timing
-        previous = 0
-        for steps, record in sorted(by_step.items()):
-            if record.get("train_seconds"):
-                rates.append(seeds * (steps - previous) / record["train_seconds"])
-            elif "train_seconds" not in record and record.get("sps") and steps:
-                rates.append(record["sps"])
-            previous = steps
-    return f"{np.median(rates):,.0f}" if rates else "not recorded"
-
-
-def _wall_time(runs_of_key: list[list[dict]]) -> str:
-    """Compile, training and evaluation of every seed: the programs' wall times summed."""
-    times = [max(r["wall_time"] for r in run) for run in runs_of_key
-             if all("wall_time" in r for r in run)]
-    return common.format_seconds(sum(times)) if len(times) == len(runs_of_key) else "not recorded"
-
-
-def run_cards(runs_of_key: list[list[dict]]) -> str:
-    """The devices named in these runs' metrics records, joined (older runs name none)."""
-    return " + ".join(sorted({r["device"] for run in runs_of_key for r in run if "device" in r}))
-
 
 
 # === A trained run: its rpo file, its checkpoint, its last evaluation episode ================
@@ -257,14 +299,15 @@ def write_video(frames: list[np.ndarray], out: Path, fps: float) -> Path:
 # === The command line ========================================================================
 
 def plot_command(args: argparse.Namespace) -> str:
-    plot_runs(args.run_dirs, args.out)
+    plot_runs(args.run_dirs, args.out, args.by_setting)
     return f"wrote {args.out}"
 
 
 def table_command(args: argparse.Namespace) -> str:
     if not (args.run_dirs or args.paper_grid):
         raise ValueError("table needs run directories (or --paper-grid)")
-    return results_table(args.run_dirs, args.paper_grid, args.commits)
+    columns = tuple(args.columns.split(",")) if args.columns else DEFAULT_COLUMNS
+    return results_table(args.run_dirs, args.paper_grid, columns, args.by_setting)
 
 
 def edges_command(args: argparse.Namespace) -> str:
@@ -305,13 +348,19 @@ def make_parser() -> argparse.ArgumentParser:
     plot = commands.add_parser("plot", help="eval return vs env steps from run directories")
     plot.add_argument("run_dirs", nargs="+", help="run directories with config.json and metrics.jsonl")
     plot.add_argument("-o", "--out", default="fig.png", help="output PNG (default fig.png)")
+    plot.add_argument("--by-setting", action="store_true",
+                      help="a curve per model and setting (the folder holding a run directory)")
     plot.set_defaults(run=plot_command)
     table = commands.add_parser("table", help="markdown table of last and peak eval return")
     table.add_argument("run_dirs", nargs="*", help="run directories with config.json and metrics.jsonl")
     table.add_argument("--paper-grid", action="store_true",
                        help="also list the paper's tasks x models that have no run (not run yet)")
-    table.add_argument("--commits", action="store_true",
-                       help="add a column with the commit each cell's runs ran at (provenance)")
+    table.add_argument("--columns", default=None,
+                       help="comma-separated columns: " + ", ".join(COLUMNS) + " (default "
+                            + ",".join(DEFAULT_COLUMNS) + "; commit: the runs' commits)")
+    table.add_argument("--by-setting", action="store_true",
+                       help="a row per model and setting, the setting being the folder that "
+                            "holds a run directory (results/STUDY/SETTING/CELL)")
     table.set_defaults(run=table_command)
     edges = commands.add_parser("edges", help="the actor's first-layer edge functions of a run "
                                               "(KAN models) as a PNG")

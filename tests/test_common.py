@@ -331,6 +331,30 @@ def test_table_gives_training_steps_per_second_and_wall_time_of_both_record_kind
                        " not recorded |")
 
 
+def test_table_by_setting_gives_a_row_per_model_and_setting_with_the_asked_columns(tmp_path):
+    for setting, kl in (("tuned", 0.2), ("tuned+kl", 0.02)):
+        run_dir = tmp_path / "study" / setting / "mlp-walk"
+        run_dir.parent.mkdir(parents=True)
+        _fake_run(run_dir, "MLP", 0, kl * 100)
+        commit = {"tuned": "a" * 40, "tuned+kl": "b" * 40}[setting]
+        (run_dir / "config.json").write_text(json.dumps({
+            "task": "walk", "model": "MLP", "provenance": {"commit": commit, "dirty": False}}))
+        records = common.read_metrics(run_dir)
+        for i, record in enumerate(records[1:]):  # a logged KL, clip fraction and entropy
+            record.update(approx_kl=kl * (i + 1), clip_fraction=0.1, entropy=float(i))
+        common.write_metrics(run_dir, records)
+    dirs = sorted(str(p) for p in (tmp_path / "study").glob("*/*"))
+    rows = analyze.results_table(dirs, columns=("last", "kl", "clip", "entropy", "commit"),
+                                 by_setting=True).splitlines()
+    assert rows[2] == ("| model, setting | last eval return | approx-KL (median) | "
+                       "clip fraction (median) | entropy at the end | commit |")
+    # KL over chunks 2-5 (step 1M has no training metrics here): 0.2 x (1..4), median 0.5
+    assert rows[4] == "| MLP, tuned | 70.0 | 0.5 | 0.1 | 3.00 | aaaaaaa |"
+    assert rows[5] == "| MLP, tuned+kl | 52.0 | 0.05 | 0.1 | 3.00 | bbbbbbb |"
+    with pytest.raises(ValueError, match="unknown column.*bogus"):
+        analyze.results_table(dirs, columns=("bogus",))
+
+
 def test_table_names_the_card_and_marks_the_paper_cells_without_a_run(tmp_path):
     _fake_run(tmp_path / "a", "SineKAN", 0, 0.0)
     metrics = tmp_path / "a" / "metrics.jsonl"
