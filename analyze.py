@@ -54,11 +54,14 @@ def load_runs(run_dirs: list[str], by_setting: bool = False) -> dict[tuple[str, 
     return runs
 
 
-def cell_curves(runs: dict[tuple[str, str], list[Run]]
-                ) -> dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]]:
+def cell_curves(
+    runs: dict[tuple[str, str], list[Run]],
+) -> dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]]:
     """{(task, row): [(env_steps, eval_return_mean) per run and seed]} from load_runs."""
-    return {key: [curve for run in runs_of_key for curve in common.seed_curves(run.records)]
-            for key, runs_of_key in runs.items()}
+    return {
+        key: [curve for run in runs_of_key for curve in common.seed_curves(run.records)]
+        for key, runs_of_key in runs.items()
+    }
 
 
 def task_order(task: str):
@@ -112,8 +115,11 @@ def train_rate(runs: list[Run]) -> str:
 
 def wall_time(runs: list[Run]) -> str:
     """Compile, training and evaluation of every seed: the programs' wall times summed."""
-    times = [max(r["wall_time"] for r in run.records) for run in runs
-             if all("wall_time" in r for r in run.records)]
+    times = [
+        max(r["wall_time"] for r in run.records)
+        for run in runs
+        if all("wall_time" in r for r in run.records)
+    ]
     return common.format_seconds(sum(times)) if len(times) == len(runs) else "not recorded"
 
 
@@ -164,19 +170,27 @@ COLUMNS = {
     "sps": ("train steps/s", lambda seeds, runs: train_rate(runs)),
     "wall": ("wall time", lambda seeds, runs: wall_time(runs)),
     "card": ("card", lambda seeds, runs: run_cards(runs) or "not recorded"),
-    "commit": ("commit", lambda seeds, runs: " + ".join(sorted({run_commit(r.config)
-                                                                for r in runs}))),
+    "commit": (
+        "commit",
+        lambda seeds, runs: " + ".join(sorted({run_commit(r.config) for r in runs})),
+    ),
     "kl": ("approx-KL (median)", lambda seeds, runs: median_of("approx_kl", runs)),
-    "kl-last": ("KL after the update (median)",
-                lambda seeds, runs: median_of("kl_last_epoch", runs)),
+    "kl-last": (
+        "KL after the update (median)",
+        lambda seeds, runs: median_of("kl_last_epoch", runs),
+    ),
     "clip": ("clip fraction (median)", lambda seeds, runs: median_of("clip_fraction", runs)),
     "entropy": ("entropy at the end", lambda seeds, runs: at_the_end("entropy", runs)),
 }
 DEFAULT_COLUMNS = ("last", "peak", "seeds", "steps", "sps", "wall", "card")
 
 
-def results_table(run_dirs: list[str], paper_grid: bool = False,
-                  columns: tuple[str, ...] = DEFAULT_COLUMNS, by_setting: bool = False) -> str:
+def results_table(
+    run_dirs: list[str],
+    paper_grid: bool = False,
+    columns: tuple[str, ...] = DEFAULT_COLUMNS,
+    by_setting: bool = False,
+) -> str:
     """A markdown table per task, a row per model (or per model and setting): the COLUMNS
     asked for, by default the eval return at the last eval and at each seed's peak (mean over
     seeds, min - max over them), seeds, steps reached (at which every seed has an eval),
@@ -184,8 +198,9 @@ def results_table(run_dirs: list[str], paper_grid: bool = False,
     that have no run say "not run yet"."""
     unknown = [name for name in columns if name not in COLUMNS]
     if unknown:
-        raise ValueError(f"unknown column(s) {', '.join(unknown)}; choose from "
-                         f"{', '.join(COLUMNS)}")
+        raise ValueError(
+            f"unknown column(s) {', '.join(unknown)}; choose from {', '.join(COLUMNS)}"
+        )
     runs = load_runs(run_dirs, by_setting)
     curves = cell_curves(runs)
     cells = set(curves)
@@ -197,8 +212,12 @@ def results_table(run_dirs: list[str], paper_grid: bool = False,
     tables = []
     for task in sorted({task for task, _ in cells}, key=task_order):
         headers = [first] + [COLUMNS[name][0] for name in columns]
-        lines = [f"#### {common.HUMANOID_TASKS.get(task, task)}", "",
-                 "| " + " | ".join(headers) + " |", "| --- |" + " --- |" * len(columns)]
+        lines = [
+            f"#### {common.HUMANOID_TASKS.get(task, task)}",
+            "",
+            "| " + " | ".join(headers) + " |",
+            "| --- |" + " --- |" * len(columns),
+        ]
         for row in sorted(row for cell_task, row in cells if cell_task == task):
             if (task, row) not in curves:
                 lines.append(f"| {row} |{' not run yet |' * len(columns)}")
@@ -210,6 +229,7 @@ def results_table(run_dirs: list[str], paper_grid: bool = False,
 
 
 # === A trained run: its rpo file, its checkpoint, its last evaluation episode ================
+
 
 def run_module(run_dir: Path):
     """The rpo_*.py module that wrote a run directory (config.json names it)."""
@@ -235,6 +255,7 @@ def load_trained(run_dir: str | Path, **overrides) -> tuple[Any, Any, int]:
 def evaluation_episode(trainer: Any, runner: Any, env_steps: int) -> dict:
     """Seed 0's episode of the evaluation at env_steps, as the run recorded it (the run's
     evaluation keys, all seeds evaluated together): obs, qpos, length."""
+
     def evaluate(params, stats, keys):
         return trainer.evaluate(runner._replace(params=params, obs_stats=stats), keys)
 
@@ -245,8 +266,10 @@ def evaluation_episode(trainer: Any, runner: Any, env_steps: int) -> dict:
 
 # === Rendering ===============================================================================
 
-def render_frames(trainer: Any, qpos: np.ndarray, width: int, height: int,
-                  camera: int | str) -> list[np.ndarray]:
+
+def render_frames(
+    trainer: Any, qpos: np.ndarray, width: int, height: int, camera: int | str
+) -> list[np.ndarray]:
     """RGB frames of the env's model at each qpos, printing frames done and frames/s."""
     import mujoco
 
@@ -262,8 +285,10 @@ def render_frames(trainer: Any, qpos: np.ndarray, width: int, height: int,
             renderer.update_scene(data, camera=camera)
             frames.append(renderer.render())
             if n % 100 == 0 or n == len(qpos):
-                print(f"rendered {n}/{len(qpos)} frames, {n / (time.time() - start):.1f} "
-                      "frames/s", flush=True)
+                print(
+                    f"rendered {n}/{len(qpos)} frames, {n / (time.time() - start):.1f} frames/s",
+                    flush=True,
+                )
     return frames
 
 
@@ -285,18 +310,42 @@ def write_video(frames: list[np.ndarray], out: Path, fps: float) -> Path:
 
         out = out.with_suffix(".gif")
         images = [Image.fromarray(f) for f in frames]
-        images[0].save(out, save_all=True, append_images=images[1:], loop=0,
-                       duration=max(20, round(1000 / fps)))
+        images[0].save(
+            out,
+            save_all=True,
+            append_images=images[1:],
+            loop=0,
+            duration=max(20, round(1000 / fps)),
+        )
         return out
     height, width, _ = frames[0].shape
-    command = [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
-               "-s", f"{width}x{height}", "-r", f"{fps:g}", "-i", "-", "-pix_fmt", "yuv420p",
-               "-vcodec", "libx264", str(out)]
+    command = [
+        ffmpeg,
+        "-y",
+        "-loglevel",
+        "error",
+        "-f",
+        "rawvideo",
+        "-pix_fmt",
+        "rgb24",
+        "-s",
+        f"{width}x{height}",
+        "-r",
+        f"{fps:g}",
+        "-i",
+        "-",
+        "-pix_fmt",
+        "yuv420p",
+        "-vcodec",
+        "libx264",
+        str(out),
+    ]
     subprocess.run(command, input=np.stack(frames).tobytes(), check=True)
     return out
 
 
 # === The command line ========================================================================
+
 
 def plot_command(args: argparse.Namespace) -> str:
     plot_runs(args.run_dirs, args.out, args.by_setting)
@@ -315,12 +364,20 @@ def edges_command(args: argparse.Namespace) -> str:
         raise ValueError(f"--top must be positive, got {args.top}")
     module = run_module(Path(args.run_dir))
     if not hasattr(module, "edge_functions"):
-        raise CheckpointError(f"{args.run_dir} is a {module.__name__}.py run: its network has "
-                              "no edge functions to draw (an MLP's units are not univariate)")
+        raise CheckpointError(
+            f"{args.run_dir} is a {module.__name__}.py run: its network has "
+            "no edge functions to draw (an MLP's units are not univariate)"
+        )
     trainer, runner, env_steps = load_trained(args.run_dir)
-    common.write_edges(module, trainer, common.seed_slice(runner.params),
-                       common.seed_slice(runner.obs_stats),
-                       evaluation_episode(trainer, runner, env_steps), args.out, args.top)
+    common.write_edges(
+        module,
+        trainer,
+        common.seed_slice(runner.params),
+        common.seed_slice(runner.obs_stats),
+        evaluation_episode(trainer, runner, env_steps),
+        args.out,
+        args.top,
+    )
     return f"wrote {args.out}"
 
 
@@ -328,10 +385,12 @@ def video_command(args: argparse.Namespace) -> str:
     if min(args.steps, args.width, args.height) < 1:
         raise ValueError("--steps, --width and --height must be positive")
     if args.width % 2 or args.height % 2:
-        raise ValueError(f"--width and --height must be even (H.264), got {args.width}x{args.height}")
+        raise ValueError(
+            f"--width and --height must be even (H.264), got {args.width}x{args.height}"
+        )
     trainer, runner, env_steps = load_trained(args.run_dir)
     episode = evaluation_episode(trainer, runner, env_steps)
-    qpos = episode["qpos"][:max(min(int(episode["length"]), args.steps), 1)]
+    qpos = episode["qpos"][: max(min(int(episode["length"]), args.steps), 1)]
     camera = args.camera
     if camera is None:  # the model's first camera (DM Control's track the body), else free
         camera = 0 if trainer.env.env.mj_model.ncam else -1
@@ -346,37 +405,66 @@ def make_parser() -> argparse.ArgumentParser:
     parser = common.OneLineParser(description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
     plot = commands.add_parser("plot", help="eval return vs env steps from run directories")
-    plot.add_argument("run_dirs", nargs="+", help="run directories with config.json and metrics.jsonl")
+    plot.add_argument(
+        "run_dirs", nargs="+", help="run directories with config.json and metrics.jsonl"
+    )
     plot.add_argument("-o", "--out", default="fig.png", help="output PNG (default fig.png)")
-    plot.add_argument("--by-setting", action="store_true",
-                      help="a curve per model and setting (the folder holding a run directory)")
+    plot.add_argument(
+        "--by-setting",
+        action="store_true",
+        help="a curve per model and setting (the folder holding a run directory)",
+    )
     plot.set_defaults(run=plot_command)
     table = commands.add_parser("table", help="markdown table of last and peak eval return")
-    table.add_argument("run_dirs", nargs="*", help="run directories with config.json and metrics.jsonl")
-    table.add_argument("--paper-grid", action="store_true",
-                       help="also list the paper's tasks x models that have no run (not run yet)")
-    table.add_argument("--columns", default=None,
-                       help="comma-separated columns: " + ", ".join(COLUMNS) + " (default "
-                            + ",".join(DEFAULT_COLUMNS) + "; commit: the runs' commits)")
-    table.add_argument("--by-setting", action="store_true",
-                       help="a row per model and setting, the setting being the folder that "
-                            "holds a run directory (results/STUDY/SETTING/CELL)")
+    table.add_argument(
+        "run_dirs", nargs="*", help="run directories with config.json and metrics.jsonl"
+    )
+    table.add_argument(
+        "--paper-grid",
+        action="store_true",
+        help="also list the paper's tasks x models that have no run (not run yet)",
+    )
+    table.add_argument(
+        "--columns",
+        default=None,
+        help="comma-separated columns: "
+        + ", ".join(COLUMNS)
+        + " (default "
+        + ",".join(DEFAULT_COLUMNS)
+        + "; commit: the runs' commits)",
+    )
+    table.add_argument(
+        "--by-setting",
+        action="store_true",
+        help="a row per model and setting, the setting being the folder that "
+        "holds a run directory (results/STUDY/SETTING/CELL)",
+    )
     table.set_defaults(run=table_command)
-    edges = commands.add_parser("edges", help="the actor's first-layer edge functions of a run "
-                                              "(KAN models) as a PNG")
+    edges = commands.add_parser(
+        "edges", help="the actor's first-layer edge functions of a run (KAN models) as a PNG"
+    )
     edges.add_argument("run_dir", help="run directory with config.json and checkpoint.npz")
     edges.add_argument("-o", "--out", default="edges.png", help="output PNG (default edges.png)")
     edges.add_argument("--top", type=int, default=16, help="edges to draw, most important first")
     edges.set_defaults(run=edges_command)
     video = commands.add_parser("video", help="render one deterministic evaluation episode")
     video.add_argument("run_dir", help="run directory with config.json and checkpoint.npz")
-    video.add_argument("-o", "--out", default="episode.mp4",
-                       help="output .mp4 (.gif where no ffmpeg is found, or if asked for)")
-    video.add_argument("--steps", type=int, default=common.EPISODE_LENGTH, help="env steps to render")
+    video.add_argument(
+        "-o",
+        "--out",
+        default="episode.mp4",
+        help="output .mp4 (.gif where no ffmpeg is found, or if asked for)",
+    )
+    video.add_argument(
+        "--steps", type=int, default=common.EPISODE_LENGTH, help="env steps to render"
+    )
     video.add_argument("--width", type=int, default=480, help="frame width (even)")
     video.add_argument("--height", type=int, default=360, help="frame height (even)")
-    video.add_argument("--camera", default=None,
-                       help="camera name or id (default: the model's first camera, else free)")
+    video.add_argument(
+        "--camera",
+        default=None,
+        help="camera name or id (default: the model's first camera, else free)",
+    )
     video.set_defaults(run=video_command)
     return parser
 

@@ -68,6 +68,7 @@ def env_only(task: str, num_envs: int, unroll: int, repeats: int, stagger: bool)
             action = jax.random.uniform(key, (num_envs, env.action_size), minval=-1, maxval=1)
             state, out = env.step(state, action)
             return state, out.reward
+
         return jax.lax.scan(step, state, jax.random.split(key, unroll))
 
     compile_seconds, seconds = timed(rollout, state, jax.random.PRNGKey(1), repeats=repeats)
@@ -92,17 +93,19 @@ def mlp_width(params: int, obs: int, out: int) -> int:
 
 # The actors the network section times: the KANs and per-output learnable knots; rpo_mlp's
 # network is timed at the policy and the value budgets as the yardstick.
-NETWORKS = {**{name: MODELS[name] for name in ("TruKAN-Fixed", "TruKAN-Learnable", "KAN",
-                                               "SineKAN")},
-            "TruKAN per-output": (rpo_trukan, {"learnable_knots": True, "knots": "per-output"})}
+NETWORKS = {
+    **{name: MODELS[name] for name in ("TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN")},
+    "TruKAN per-output": (rpo_trukan, {"learnable_knots": True, "knots": "per-output"}),
+}
 
 
 def actor(module, overrides: dict, out: int = 42, hidden: int | None = None):
     """(params, apply, info) of `module`'s network from 67 obs to `out` outputs, its width
     chosen for the policy budget unless given; info counts weights and, on top, knots."""
     cfg = dataclasses.replace(module.Config(task="walk"), **overrides).resolved()
-    params = module.init_network(jax.random.PRNGKey(1), 67, out,
-                                 hidden or module.choose_hidden(67, 21, cfg), cfg)
+    params = module.init_network(
+        jax.random.PRNGKey(1), 67, out, hidden or module.choose_hidden(67, 21, cfg), cfg
+    )
     weights = common.count_params(params, module.KNOT_LEAVES)
     info = {"params": weights, "knot_params": common.count_params(params) - weights}
     return params, functools.partial(module.apply_network, cfg=cfg), info
@@ -122,10 +125,13 @@ def network_cost(batch: int, repeats: int) -> dict:
         params, apply, info = actor(rpo_mlp, {}, out, h)
         nets[f"MLP h={h} ->{out}"] = (params, apply, {"params": info["params"]})
     nets = {**kans, **nets}  # the table's order; the policy-budget MLP stays the yardstick
-    return interleaved_ms({name: (loss_gradient(apply), params)
-                           for name, (params, apply, _) in nets.items()},
-                          batch, repeats, {name: info for name, (_, _, info) in nets.items()},
-                          yardstick=next(name for name in nets if name.startswith("MLP")))
+    return interleaved_ms(
+        {name: (loss_gradient(apply), params) for name, (params, apply, _) in nets.items()},
+        batch,
+        repeats,
+        {name: info for name, (_, _, info) in nets.items()},
+        yardstick=next(name for name in nets if name.startswith("MLP")),
+    )
 
 
 def interleaved_ms(fns: dict, batch: int, repeats: int, info: dict, yardstick: str) -> dict:
@@ -146,9 +152,13 @@ def interleaved_ms(fns: dict, batch: int, repeats: int, info: dict, yardstick: s
     results = {}
     for name, times in seconds.items():
         ms = 1e3 * np.array(times[1:])
-        results[name] = {"ms": float(np.median(ms)), "ms_p10": float(np.percentile(ms, 10)),
-                         "ms_p90": float(np.percentile(ms, 90)),
-                         "x_mlp": float(np.median(ms / (1e3 * reference))), **info.get(name, {})}
+        results[name] = {
+            "ms": float(np.median(ms)),
+            "ms_p10": float(np.percentile(ms, 10)),
+            "ms_p90": float(np.percentile(ms, 90)),
+            "x_mlp": float(np.median(ms / (1e3 * reference))),
+            **info.get(name, {}),
+        }
     return results
 
 
@@ -168,25 +178,40 @@ def network_profile(batch: int, repeats: int) -> dict:
     by its argument, with its frequencies' gradient stopped; TruKAN-Fixed without LayerNorm,
     and with its basis built in the layout (B, I, k+1+K) and transposed."""
     with_sin, without_sine, fixed_freq, edge_major = (
-        module_copy(module, tag) for module, tag in ((rpo_sinekan, "sin"), (rpo_sinekan, "arg"),
-                                                     (rpo_sinekan, "freq"), (rpo_trukan, "bif")))
+        module_copy(module, tag)
+        for module, tag in (
+            (rpo_sinekan, "sin"),
+            (rpo_sinekan, "arg"),
+            (rpo_sinekan, "freq"),
+            (rpo_trukan, "bif"),
+        )
+    )
     with_sin.sine, without_sine.sine = jnp.sin, lambda t: t
     fixed_freq.sinekan_basis = lambda x, freq, phases: rpo_sinekan.sinekan_basis(
-        x, jax.lax.stop_gradient(freq), phases)
+        x, jax.lax.stop_gradient(freq), phases
+    )
     edge_major.shared_basis_by_term = lambda x, knots, order: rpo_trukan.trukan_basis(
-        x, knots, order).transpose(0, 2, 1)
+        x, knots, order
+    ).transpose(0, 2, 1)
     nets = {"MLP h=180 ->42": actor(rpo_mlp, {}, 42, 180)}
-    nets.update({name: actor(module, overrides) for name, (module, overrides) in MODELS.items()
-                 if name != "MLP"})
+    nets.update(
+        {
+            name: actor(module, overrides)
+            for name, (module, overrides) in MODELS.items()
+            if name != "MLP"
+        }
+    )
     fns = {}
     for name, (params, apply, _) in nets.items():
         fns[name] = (loss_gradient(apply), params)
         fns[f"{name}, forward only"] = (apply, params)
     for name, module, overrides in (
-            ("SineKAN, jnp.sin", with_sin, {}), ("SineKAN, sine -> argument", without_sine, {}),
-            ("SineKAN, frequencies' gradient stopped", fixed_freq, {}),
-            ("TruKAN-Fixed, no LayerNorm", rpo_trukan, {"norm": "none"}),
-            ("TruKAN-Fixed, basis (B, I, k+1+K) transposed", edge_major, {})):
+        ("SineKAN, jnp.sin", with_sin, {}),
+        ("SineKAN, sine -> argument", without_sine, {}),
+        ("SineKAN, frequencies' gradient stopped", fixed_freq, {}),
+        ("TruKAN-Fixed, no LayerNorm", rpo_trukan, {"norm": "none"}),
+        ("TruKAN-Fixed, basis (B, I, k+1+K) transposed", edge_major, {}),
+    ):
         params, apply, _ = actor(module, overrides)
         fns[name] = (loss_gradient(apply), params)
     return interleaved_ms(fns, batch, repeats, {}, yardstick="MLP h=180 ->42")
@@ -195,8 +220,12 @@ def network_profile(batch: int, repeats: int) -> dict:
 def trainer_throughput(name: str, task: str, num_envs: int, unroll: int) -> dict:
     """Steps/s of one trainer at paper settings over two chunks of two iterations (no eval)."""
     module, overrides = MODELS[name]
-    cfg = dataclasses.replace(module.Config(task=task, num_envs=num_envs, unroll_length=unroll,
-                                            eval_every=2 * num_envs * unroll), **overrides)
+    cfg = dataclasses.replace(
+        module.Config(
+            task=task, num_envs=num_envs, unroll_length=unroll, eval_every=2 * num_envs * unroll
+        ),
+        **overrides,
+    )
     trainer = module.make_train(cfg)
     runner = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     start = time.time()
@@ -210,21 +239,25 @@ def trainer_throughput(name: str, task: str, num_envs: int, unroll: int) -> dict
 
 def trainer_phases(task: str, num_envs: int, unroll: int, repeats: int) -> dict:
     """Where TruKAN-Fixed's time goes: one rollout + GAE, one update (all epochs), one eval."""
-    trainer = rpo_trukan.make_train(rpo_trukan.Config(task=task, num_envs=num_envs,
-                                                      unroll_length=unroll))
+    trainer = rpo_trukan.make_train(
+        rpo_trukan.Config(task=task, num_envs=num_envs, unroll_length=unroll)
+    )
     runner = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     key = jax.random.PRNGKey(1)
     _, collect_s = timed(trainer.collect, runner, repeats=repeats)
     _, batch, _ = jax.jit(trainer.collect)(runner)
-    _, learn_s = timed(trainer.learn, runner.params, runner.opt_state, batch, key,
-                       repeats=repeats)
+    _, learn_s = timed(trainer.learn, runner.params, runner.opt_state, batch, key, repeats=repeats)
     _, eval_s = timed(trainer.evaluate, runner, key, repeats=1)
     cfg = trainer.cfg
     chunk_s = cfg.iterations_per_chunk * (collect_s + learn_s)
-    return {"collect_ms": 1e3 * collect_s, "learn_ms": 1e3 * learn_s, "eval_s": eval_s,
-            "train_sps": cfg.batch_size / (collect_s + learn_s),
-            "eval_share": eval_s / (chunk_s + eval_s),
-            "sps_with_eval": cfg.iterations_per_chunk * cfg.batch_size / (chunk_s + eval_s)}
+    return {
+        "collect_ms": 1e3 * collect_s,
+        "learn_ms": 1e3 * learn_s,
+        "eval_s": eval_s,
+        "train_sps": cfg.batch_size / (collect_s + learn_s),
+        "eval_share": eval_s / (chunk_s + eval_s),
+        "sps_with_eval": cfg.iterations_per_chunk * cfg.batch_size / (chunk_s + eval_s),
+    }
 
 
 def brax_ppo_throughput(task: str, num_envs: int, tiny: bool) -> dict:
@@ -246,8 +279,12 @@ def brax_ppo_throughput(task: str, num_envs: int, tiny: bool) -> dict:
             sps.append(brax_ppo.training_sps(metrics, config))
 
     brax_ppo.run(task, config, progress)
-    return {"sps": statistics.median(sps), "compile_s": times[1] - times[0],
-            "unroll": config.unroll_length, "updates_per_batch": config.num_updates_per_batch}
+    return {
+        "sps": statistics.median(sps),
+        "compile_s": times[1] - times[0],
+        "unroll": config.unroll_length,
+        "updates_per_batch": config.num_updates_per_batch,
+    }
 
 
 def print_table(report: dict) -> None:
@@ -260,38 +297,54 @@ def print_table(report: dict) -> None:
         rows.append(("Brax PPO", report["brax_ppo"], None))
     network = report.get("network", {})
     rows += [(name, row, network.get(name)) for name, row in report.get("trainers", {}).items()]
-    rows += [(name + " (net only)", None, net) for name, net in network.items()
-             if name not in report.get("trainers", {})]
+    rows += [
+        (name + " (net only)", None, net)
+        for name, net in network.items()
+        if name not in report.get("trainers", {})
+    ]
     print(f"{report['device']}, {common.resolve_task(report['task'])}, {report['num_envs']} envs")
-    print(f"{'what':<30}{'steps/s':>11}{'x env':>7}{'x Brax':>8}{'compile s':>10}{'net ms':>8}"
-          f"{'(10-90%)':>16}{'x MLP':>7}{'params':>8}")
+    print(
+        f"{'what':<30}{'steps/s':>11}{'x env':>7}{'x Brax':>8}{'compile s':>10}{'net ms':>8}"
+        f"{'(10-90%)':>16}{'x MLP':>7}{'params':>8}"
+    )
     for name, speed, net in rows:
         cells = [f"{name:<30}"]
         if speed:
-            cells += [f"{speed['sps']:>11,.0f}", f"{speed['sps'] / env_sps:>7.2f}",
-                      f"{speed['sps'] / brax_sps:>8.2f}" if brax_sps else f"{'-':>8}",
-                      f"{speed['compile_s']:>10.1f}"]
+            cells += [
+                f"{speed['sps']:>11,.0f}",
+                f"{speed['sps'] / env_sps:>7.2f}",
+                f"{speed['sps'] / brax_sps:>8.2f}" if brax_sps else f"{'-':>8}",
+                f"{speed['compile_s']:>10.1f}",
+            ]
         else:
             cells += [f"{'':>11}{'':>7}{'':>8}{'':>10}"]
         if net:
             spread = f"({net['ms_p10']:.1f}-{net['ms_p90']:.1f})"
-            cells += [f"{net['ms']:>8.2f}", f"{spread:>16}", f"{net['x_mlp']:>7.2f}",
-                      f"{net['params']:>8,}"]
+            cells += [
+                f"{net['ms']:>8.2f}",
+                f"{spread:>16}",
+                f"{net['x_mlp']:>7.2f}",
+                f"{net['params']:>8,}",
+            ]
         print("".join(cells))
     for name, net in report.get("profile", {}).items():
         spread = f"({net['ms_p10']:.1f}-{net['ms_p90']:.1f})"
         print(f"{'profile: ' + name:<58}{net['ms']:>8.2f}{spread:>16}{net['x_mlp']:>7.2f}")
     if "reset_cost" in report:
         cost = report["reset_cost"]
-        print(f"one batched reset {cost['reset_ms']:.2f} ms = {cost['reset_in_steps']:.1f} "
-              f"batched steps ({cost['step_ms']:.2f} ms)")
+        print(
+            f"one batched reset {cost['reset_ms']:.2f} ms = {cost['reset_in_steps']:.1f} "
+            f"batched steps ({cost['step_ms']:.2f} ms)"
+        )
     if "phases" in report:
         ph = report["phases"]
         learn_share = ph["learn_ms"] / (ph["collect_ms"] + ph["learn_ms"])
-        print(f"TruKAN-Fixed per batch: rollout + GAE {ph['collect_ms']:.0f} ms, update "
-              f"{ph['learn_ms']:.0f} ms ({100 * learn_share:.0f}% of training); one evaluation "
-              f"{ph['eval_s']:.1f} s = {100 * ph['eval_share']:.0f}% of a chunk's wall time, "
-              f"{ph['sps_with_eval']:,.0f} steps/s with it")
+        print(
+            f"TruKAN-Fixed per batch: rollout + GAE {ph['collect_ms']:.0f} ms, update "
+            f"{ph['learn_ms']:.0f} ms ({100 * learn_share:.0f}% of training); one evaluation "
+            f"{ph['eval_s']:.1f} s = {100 * ph['eval_share']:.0f}% of a chunk's wall time, "
+            f"{ph['sps_with_eval']:,.0f} steps/s with it"
+        )
 
 
 def previous_report(path: str, report: dict) -> dict:
@@ -314,19 +367,32 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--trainers", action="store_true", help="also time the four trainers")
     parser.add_argument("--brax", action="store_true", help="also time Playground's Brax PPO")
-    parser.add_argument("--profile", action="store_true",
-                        help="also time the actors' forward passes and pieces (network_profile)")
+    parser.add_argument(
+        "--profile",
+        action="store_true",
+        help="also time the actors' forward passes and pieces (network_profile)",
+    )
     parser.add_argument("--tiny", action="store_true", help="CPU smoke size (8 envs, batch 256)")
-    parser.add_argument("--env-only", action="store_true",
-                        help="only the env sections: reset cost, staggered and lockstep env-only")
+    parser.add_argument(
+        "--env-only",
+        action="store_true",
+        help="only the env sections: reset cost, staggered and lockstep env-only",
+    )
     parser.add_argument("--out", default="bench.json")
-    parser.add_argument("--resume", action="store_true",
-                        help="keep the sections already in --out (same device, task and size)")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the sections already in --out (same device, task and size)",
+    )
     args = parser.parse_args(argv)
     if args.tiny:
         args.num_envs, args.net_batch, args.repeats, args.unroll = 8, 256, 2, 4
-    report = {"device": jax.devices()[0].device_kind, "task": args.task,
-              "num_envs": args.num_envs, "unroll": args.unroll}
+    report = {
+        "device": jax.devices()[0].device_kind,
+        "task": args.task,
+        "num_envs": args.num_envs,
+        "unroll": args.unroll,
+    }
     report = previous_report(args.out, report) if args.resume else report
     sections = {  # the table's core first, so a run cut short keeps the most
         "env_only": lambda: env_only(args.task, args.num_envs, args.unroll, args.repeats, True),
@@ -336,18 +402,24 @@ def main(argv=None) -> int:
         sections["network"] = lambda: network_cost(args.net_batch, args.repeats)
     if args.profile and not args.env_only:
         sections["profile"] = lambda: network_profile(args.net_batch, args.repeats)
-    trainers = {f"trainers/{name}": functools.partial(
-        trainer_throughput, name, args.task, args.num_envs, args.unroll) for name in MODELS}
+    trainers = {
+        f"trainers/{name}": functools.partial(
+            trainer_throughput, name, args.task, args.num_envs, args.unroll
+        )
+        for name in MODELS
+    }
     if args.trainers:  # TruKAN-Fixed against Brax PPO first
         sections["trainers/TruKAN-Fixed"] = trainers.pop("trainers/TruKAN-Fixed")
     if args.brax:
         sections["brax_ppo"] = lambda: brax_ppo_throughput(args.task, args.num_envs, args.tiny)
     if args.trainers:  # where TruKAN-Fixed's time goes, then the other models
-        sections["phases"] = lambda: trainer_phases(args.task, args.num_envs, args.unroll,
-                                                    args.repeats)
+        sections["phases"] = lambda: trainer_phases(
+            args.task, args.num_envs, args.unroll, args.repeats
+        )
         sections.update(trainers)
-    sections["env_only_lockstep"] = lambda: env_only(args.task, args.num_envs, args.unroll,
-                                                     args.repeats, False)
+    sections["env_only_lockstep"] = lambda: env_only(
+        args.task, args.num_envs, args.unroll, args.repeats, False
+    )
     for name, measure in sections.items():  # written as it goes, so a cut-off run keeps its part
         group, _, leaf = name.rpartition("/")
         into = report.setdefault(group, {}) if group else report

@@ -33,8 +33,10 @@ def scale_envs(config, num_envs: int):
     batch_size x num_minibatches to be a multiple of num_envs), every other setting stays."""
     batch_size = config.batch_size * num_envs / config.num_envs
     if num_envs <= 0 or batch_size != int(batch_size) or batch_size < 1:
-        raise ValueError(f"--num-envs {num_envs} does not scale Playground's batch_size "
-                         f"{config.batch_size} at {config.num_envs} envs to a whole number")
+        raise ValueError(
+            f"--num-envs {num_envs} does not scale Playground's batch_size "
+            f"{config.batch_size} at {config.num_envs} envs to a whole number"
+        )
     config.batch_size = int(batch_size)
     config.num_envs = num_envs
     return config
@@ -56,7 +58,8 @@ def eval_interval(config, total_steps: int, eval_every: int) -> int:
             f"({steps_per_update(config):,} per update x {max(config.num_resets_per_eval, 1)} "
             f"resets); --total-steps {total_steps:,} is not a whole number of its "
             f"{interval:,}-step eval intervals (e.g. {max(1, round(total_steps / interval)) * interval:,}"
-            f", or a smaller --eval-every)")
+            f", or a smaller --eval-every)"
+        )
     return interval
 
 
@@ -71,35 +74,63 @@ def run(task: str, config, progress_fn, seed: int = 0):
     """Train Brax PPO with `config`; progress_fn(env_steps, metrics) at every evaluation."""
     if not hasattr(jax, "device_put_replicated"):  # removed in JAX 0.10; brax 0.14.2 calls it
         jax.device_put_replicated = lambda tree, devices: jax.tree_util.tree_map(
-            lambda x: jnp.stack([x] * len(devices)), tree)
+            lambda x: jnp.stack([x] * len(devices)), tree
+        )
     from brax.training.agents.ppo import train as ppo
     from mujoco_playground import registry, wrapper
 
     env = registry.load(common.resolve_task(task), config_overrides={"impl": "jax"})
     kwargs = {k: v for k, v in config.items() if k != "network_factory"}
-    return ppo.train(environment=env, wrap_env_fn=wrapper.wrap_for_brax_training,
-                     progress_fn=progress_fn, seed=seed, **kwargs)
+    return ppo.train(
+        environment=env,
+        wrap_env_fn=wrapper.wrap_for_brax_training,
+        progress_fn=progress_fn,
+        seed=seed,
+        **kwargs,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     parser.add_argument("--task", default="walk", help="stand, walk, run or a DM Control name")
     # Brax evaluates after 10 updates (num_resets_per_eval) of 983,040 steps at 2048 envs:
     # three such intervals are the largest budget within the paper's 32M
-    parser.add_argument("--total-steps", type=int, default=29_491_200,
-                        help="env steps; a whole number of eval intervals (Brax overshoots others)")
-    parser.add_argument("--eval-every", type=int, default=9_830_400,
-                        help="env steps between evaluations (rounded to Brax's blocks of updates)")
-    parser.add_argument("--num-envs", type=int, default=None,
-                        help="training envs (default Playground's 2048); batch_size scales with them")
-    parser.add_argument("--num-eval-envs", type=int, default=128,
-                        help="evaluation episodes per eval (Brax's default 128)")
-    parser.add_argument("--deterministic-eval", action="store_true",
-                        help="evaluate the mean action, as the rpo_*.py files do (Brax's and "
-                             "Playground's default samples the policy)")
+    parser.add_argument(
+        "--total-steps",
+        type=int,
+        default=29_491_200,
+        help="env steps; a whole number of eval intervals (Brax overshoots others)",
+    )
+    parser.add_argument(
+        "--eval-every",
+        type=int,
+        default=9_830_400,
+        help="env steps between evaluations (rounded to Brax's blocks of updates)",
+    )
+    parser.add_argument(
+        "--num-envs",
+        type=int,
+        default=None,
+        help="training envs (default Playground's 2048); batch_size scales with them",
+    )
+    parser.add_argument(
+        "--num-eval-envs",
+        type=int,
+        default=128,
+        help="evaluation episodes per eval (Brax's default 128)",
+    )
+    parser.add_argument(
+        "--deterministic-eval",
+        action="store_true",
+        help="evaluate the mean action, as the rpo_*.py files do (Brax's and "
+        "Playground's default samples the policy)",
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--run-dir", default=None, help="default runs/brax_ppo-<task>-s<seed>-<time>")
+    parser.add_argument(
+        "--run-dir", default=None, help="default runs/brax_ppo-<task>-s<seed>-<time>"
+    )
     args = parser.parse_args(argv)
     try:
         config = playground_config(args.task)
@@ -108,12 +139,20 @@ def main(argv: list[str] | None = None) -> int:
         config.num_timesteps = args.total_steps
         config.num_eval_envs = args.num_eval_envs
         config.deterministic_eval = args.deterministic_eval
-        config.num_evals = args.total_steps // eval_interval(config, args.total_steps,
-                                                             args.eval_every) + 1
+        config.num_evals = (
+            args.total_steps // eval_interval(config, args.total_steps, args.eval_every) + 1
+        )
         run_dir = common.create_run_dir(
-            args.run_dir or f"runs/brax_ppo-{args.task}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}",
-            {"model": MODEL, "task": args.task, "seed": args.seed, **config.to_dict(),
-             "provenance": common.provenance(__file__)})
+            args.run_dir
+            or f"runs/brax_ppo-{args.task}-s{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}",
+            {
+                "model": MODEL,
+                "task": args.task,
+                "seed": args.seed,
+                **config.to_dict(),
+                "provenance": common.provenance(__file__),
+            },
+        )
     except (ValueError, FileExistsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -121,16 +160,22 @@ def main(argv: list[str] | None = None) -> int:
     progress = common.Progress(args.total_steps)
 
     def log(env_steps, metrics):
-        record = {"seed": args.seed, "env_steps": int(env_steps), "wall_time": time.time() - start,
-                  "sps": training_sps(metrics, config),
-                  "eval_return_mean": float(metrics["eval/episode_reward"]),
-                  "eval_return_std": float(metrics.get("eval/episode_reward_std", 0.0)),
-                  "device": jax.devices()[0].device_kind}
+        record = {
+            "seed": args.seed,
+            "env_steps": int(env_steps),
+            "wall_time": time.time() - start,
+            "sps": training_sps(metrics, config),
+            "eval_return_mean": float(metrics["eval/episode_reward"]),
+            "eval_return_std": float(metrics.get("eval/episode_reward_std", 0.0)),
+            "device": jax.devices()[0].device_kind,
+        }
         common.append_metrics(run_dir, record)
         print(progress.line(int(env_steps), [record]), flush=True)
 
-    print(f"{MODEL} on {common.resolve_task(args.task)}: {config.num_envs} envs, "
-          f"{args.total_steps:,} steps, run dir {run_dir}")
+    print(
+        f"{MODEL} on {common.resolve_task(args.task)}: {config.num_envs} envs, "
+        f"{args.total_steps:,} steps, run dir {run_dir}"
+    )
     run(args.task, config, log, args.seed)
     common.plot_learning_curve(run_dir)
     print(f"done in {common.format_seconds(time.time() - start)}; wrote {run_dir}")

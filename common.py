@@ -48,6 +48,7 @@ def resolve_task(task: str) -> str:
     if task in HUMANOID_TASKS:
         return HUMANOID_TASKS[task]
     from mujoco_playground import registry  # only for the other names: a slow first import
+
     names = tuple(registry.dm_control_suite.ALL_ENVS)
     if task in names:
         return task
@@ -105,16 +106,20 @@ class VecEnv:
         number of steps, so envs are spread over the episode instead of in lockstep."""
         key, reset_key, stagger_key = jax.random.split(key, 3)
         inner = self.fresh_states(reset_key, self.num_envs)
-        t = (jax.random.randint(stagger_key, (self.num_envs,), 0, self.episode_length) if stagger
-             else jnp.zeros(self.num_envs, jnp.int32))
+        t = (
+            jax.random.randint(stagger_key, (self.num_envs,), 0, self.episode_length)
+            if stagger
+            else jnp.zeros(self.num_envs, jnp.int32)
+        )
         state = EnvState(inner, t, jnp.zeros(self.num_envs), key, None, None)
         return self.refill(state), _finite(inner.obs)
 
     def refill(self, state: EnvState) -> EnvState:
         """A new pool of pool_size fresh starts, each an env.reset with its own key."""
         key, pool_key = jax.random.split(state.key)
-        return state._replace(key=key, pool=self.fresh_states(pool_key, self.pool_size),
-                              used=jnp.zeros((), jnp.int32))
+        return state._replace(
+            key=key, pool=self.fresh_states(pool_key, self.pool_size), used=jnp.zeros((), jnp.int32)
+        )
 
     def physics_step(self, inner: Any, action: jax.Array) -> tuple[Any, jax.Array, jax.Array]:
         """(next states, reward, terminated) of every env, without any reset. A NaN reward (NaN
@@ -136,13 +141,21 @@ class VecEnv:
         slot = (state.used + jnp.cumsum(done) - 1) % self.pool_size  # k-th finished: entry k
         fresh = jax.tree_util.tree_map(lambda pool: pool[slot], state.pool)
         inner = _where_tree(done, fresh, inner)
-        new_state = state._replace(inner=inner, t=jnp.where(done, 0, t),
-                                   episode_return=jnp.where(done, 0.0, episode_return),
-                                   used=state.used + done.sum())
+        new_state = state._replace(
+            inner=inner,
+            t=jnp.where(done, 0, t),
+            episode_return=jnp.where(done, 0.0, episode_return),
+            used=state.used + done.sum(),
+        )
         return new_state, StepResult(
-            obs=_finite(inner.obs), reward=reward, terminated=terminated, truncated=truncated,
-            final_obs=final_obs, episode_return=jnp.where(done, episode_return, 0.0),
-            episode_length=jnp.where(done, t, 0))
+            obs=_finite(inner.obs),
+            reward=reward,
+            terminated=terminated,
+            truncated=truncated,
+            final_obs=final_obs,
+            episode_return=jnp.where(done, episode_return, 0.0),
+            episode_length=jnp.where(done, t, 0),
+        )
 
     def fresh_states(self, key: jax.Array, count: int) -> Any:
         """count fresh env.resets, each with its own key."""
@@ -150,8 +163,13 @@ class VecEnv:
             return jax.vmap(_traced_once(self.env.reset))(jax.random.split(key, count))
 
 
-def make_env(task: str, num_envs: int, impl: str = "jax",
-             episode_length: int = EPISODE_LENGTH, refill_every: int = 1) -> VecEnv:
+def make_env(
+    task: str,
+    num_envs: int,
+    impl: str = "jax",
+    episode_length: int = EPISODE_LENGTH,
+    refill_every: int = 1,
+) -> VecEnv:
     """The vectorised env for `task` (stand/walk/run or any playground DM Control name): impl
     'jax' is pure MJX (the paper's), 'warp' needs warp-lang and a GPU; refill_every, the steps
     between the caller's `refill`s, sizes the pool of fresh starts."""
@@ -161,8 +179,13 @@ def make_env(task: str, num_envs: int, impl: str = "jax",
     # twice the episodes expected to end between refills (each env ends one every
     # episode_length steps), plus 8 for the spread of a staggered batch
     pool_size = math.ceil(2 * num_envs * refill_every / episode_length) + 8
-    return VecEnv(name=name, env=_playground_env(name, impl), num_envs=num_envs,
-                  episode_length=episode_length, pool_size=pool_size)
+    return VecEnv(
+        name=name,
+        env=_playground_env(name, impl),
+        num_envs=num_envs,
+        episode_length=episode_length,
+        pool_size=pool_size,
+    )
 
 
 @functools.cache
@@ -170,11 +193,13 @@ def _playground_env(name: str, impl: str) -> Any:
     """The playground env, loaded once per process: a run's training and evaluation VecEnvs
     share it, and so the one trace of its reset and step (_traced_once)."""
     from mujoco_playground import registry
+
     env = registry.load(name, config_overrides={"impl": impl})
     if jax.process_count() > 1:
         # mjx.put_model puts the model on jax.devices()[0], which on every process but 0 is
         # another host's device (--distributed): put it on this host's own device instead.
         from mujoco import mjx
+
         env._mjx_model = mjx.put_model(env.mj_model, impl=impl, device=jax.local_devices()[0])
     return env
 
@@ -209,9 +234,11 @@ def _where_tree(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
 # CleanRL's NormalizeObservation / NormalizeReward as pure functions: the statistics live in
 # each rpo file's runner state.
 
+
 class ObsStats(NamedTuple):
     """Running mean and variance (Welford / Chan's parallel merge) of the observations, or of
     the discounted return (a 1-vector) for scale_rewards."""
+
     count: jax.Array
     mean: jax.Array
     m2: jax.Array
@@ -229,7 +256,7 @@ def update_obs_stats(stats: ObsStats, obs: jax.Array) -> ObsStats:
     count = stats.count + n
     delta = batch_mean - stats.mean
     mean = stats.mean + delta * n / count
-    m2 = stats.m2 + batch_m2 + delta ** 2 * stats.count * n / count
+    m2 = stats.m2 + batch_m2 + delta**2 * stats.count * n / count
     return ObsStats(count, mean, m2)
 
 
@@ -238,11 +265,13 @@ def normalize_obs(stats: ObsStats, obs: jax.Array) -> jax.Array:
     return jnp.clip((obs - stats.mean) * jax.lax.rsqrt(var + 1e-8), -10.0, 10.0)
 
 
-def scale_rewards(stats: ObsStats, discounted: jax.Array, rewards: jax.Array,
-                  done: jax.Array, gamma: float):
+def scale_rewards(
+    stats: ObsStats, discounted: jax.Array, rewards: jax.Array, done: jax.Array, gamma: float
+):
     """CleanRL's NormalizeReward on a (T, N) rollout: rewards / std of the discounted return.
     discounted (N,) carries each env's running discounted return across rollouts (restarted
     where an episode ends); returns (stats, discounted, scaled rewards)."""
+
     def accumulate(running, step):
         reward, cut = step
         running = gamma * running + reward
@@ -268,7 +297,12 @@ def make_evaluator(env: VecEnv, policy_fn: PolicyFn) -> Callable[[Any, jax.Array
     def evaluate(params: Any, key: jax.Array) -> dict:
         key, reset_key = jax.random.split(key)
         n = env.num_envs
-        start = (env.fresh_states(reset_key, n), jnp.ones(n, bool), jnp.zeros(n), jnp.zeros(n, jnp.int32))
+        start = (
+            env.fresh_states(reset_key, n),
+            jnp.ones(n, bool),
+            jnp.zeros(n),
+            jnp.zeros(n, jnp.int32),
+        )
 
         def step(carry, step_key):
             inner, alive, totals, lengths = carry
@@ -283,22 +317,29 @@ def make_evaluator(env: VecEnv, policy_fn: PolicyFn) -> Callable[[Any, jax.Array
 
         step_keys = jax.random.split(key, env.episode_length)
         (_, _, totals, lengths), (obs, qpos) = jax.lax.scan(step, start, step_keys)
-        return {"episode": {"obs": obs, "qpos": qpos, "length": lengths[0]},
-                "eval_return_mean": totals.mean(), "eval_return_std": totals.std(),
-                "eval_return_min": totals.min(), "eval_return_max": totals.max(),
-                "eval_length_mean": lengths.mean()}
+        return {
+            "episode": {"obs": obs, "qpos": qpos, "length": lengths[0]},
+            "eval_return_mean": totals.mean(),
+            "eval_return_std": totals.std(),
+            "eval_return_min": totals.min(),
+            "eval_return_max": totals.max(),
+            "eval_length_mean": lengths.mean(),
+        }
 
     return jax.jit(evaluate)
 
 
 # === Run directories and logging =============================================================
 
+
 def refuse_existing_run_dir(run_dir: str | os.PathLike) -> None:
     """FileExistsError if `run_dir` exists and holds anything."""
     path = Path(run_dir)
     if path.exists() and any(path.iterdir()):
-        raise FileExistsError(f"run directory {path} already exists; choose another --run-dir"
-                              " or pass --resume to continue it")
+        raise FileExistsError(
+            f"run directory {path} already exists; choose another --run-dir"
+            " or pass --resume to continue it"
+        )
 
 
 def create_run_dir(run_dir: str | os.PathLike, config: dict) -> Path:
@@ -316,9 +357,11 @@ PROVENANCE_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "playground")
 
 def git_state(directory: Path) -> dict:
     """The commit checked out in `directory` and whether its tracked files differ from it."""
+
     def git(*args: str) -> str:
-        done = subprocess.run(["git", "-C", str(directory), *args], capture_output=True,
-                              text=True, timeout=30)
+        done = subprocess.run(
+            ["git", "-C", str(directory), *args], capture_output=True, text=True, timeout=30
+        )
         if done.returncode:
             raise OSError(done.stderr.strip())
         return done.stdout.strip()
@@ -342,15 +385,17 @@ def provenance(code_file: str | os.PathLike) -> dict:
     """Where a run came from: the commit of the checkout holding code_file (dirty: its
     tracked files had uncommitted changes), the package versions, the backend, the devices
     and hosts, and the command line of the process."""
-    return {**git_state(Path(code_file).resolve().parent),
-            "packages": {name: package_version(name) for name in PROVENANCE_PACKAGES},
-            "python": platform.python_version(),
-            "backend": jax.default_backend(),
-            "device_kind": jax.devices()[0].device_kind,
-            "device_count": jax.device_count(),
-            "host_count": jax.process_count(),
-            "argv": sys.argv,
-            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    return {
+        **git_state(Path(code_file).resolve().parent),
+        "packages": {name: package_version(name) for name in PROVENANCE_PACKAGES},
+        "python": platform.python_version(),
+        "backend": jax.default_backend(),
+        "device_kind": jax.devices()[0].device_kind,
+        "device_count": jax.device_count(),
+        "host_count": jax.process_count(),
+        "argv": sys.argv,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
 
 
 def record_resume(run_dir: Path, code_file: str | os.PathLike) -> None:
@@ -417,16 +462,31 @@ class Progress:
         sps = self.sps(env_steps)
         returns = np.array([r["eval_return_mean"] for r in records])
         # no steps yet (the step-0 eval, Brax PPO's first eval): no rate, no ETA
-        eta = format_seconds((self.total_steps - env_steps) * self.num_seeds / sps) if sps > 0 else "?"
-        spread = (f"± {records[0].get('eval_return_std', 0.0):.2f} over episodes" if len(records) == 1
-                  else f"± {returns.std():.2f} over {len(records)} seeds")
-        per_seed, over = (" per seed", f" over {self.num_seeds} seeds") if self.num_seeds > 1 else ("", "")
-        return (f"[{100.0 * env_steps / self.total_steps:5.1f}%] steps {env_steps:>12,}{per_seed} | "
-                f"{sps:>9,.0f} SPS{over} | ETA {eta} | eval return {returns.mean():8.2f} {spread}")
+        eta = (
+            format_seconds((self.total_steps - env_steps) * self.num_seeds / sps)
+            if sps > 0
+            else "?"
+        )
+        spread = (
+            f"± {records[0].get('eval_return_std', 0.0):.2f} over episodes"
+            if len(records) == 1
+            else f"± {returns.std():.2f} over {len(records)} seeds"
+        )
+        per_seed, over = (
+            (" per seed", f" over {self.num_seeds} seeds") if self.num_seeds > 1 else ("", "")
+        )
+        return (
+            f"[{100.0 * env_steps / self.total_steps:5.1f}%] steps {env_steps:>12,}{per_seed} | "
+            f"{sps:>9,.0f} SPS{over} | ETA {eta} | eval return {returns.mean():8.2f} {spread}"
+        )
 
     def sps(self, env_steps: int) -> float:
         """Env steps per second, summed over the seeds, since the start (or the resume)."""
-        return (env_steps - self.start_step) * self.num_seeds / max(time.time() - self.start_time, 1e-9)
+        return (
+            (env_steps - self.start_step)
+            * self.num_seeds
+            / max(time.time() - self.start_time, 1e-9)
+        )
 
 
 def format_seconds(seconds: float) -> str:
@@ -437,14 +497,16 @@ def format_seconds(seconds: float) -> str:
 
 # === Several hosts ===========================================================================
 
+
 def init_distributed() -> None:
     """Join a multi-host run (--distributed): on SLURM, Open MPI, Kubernetes or Cloud TPU the
     cluster is detected; by hand, set JAX_COORDINATOR_ADDRESS (host:port of process 0),
     JAX_NUM_PROCESSES and JAX_PROCESS_ID on every host. CPU processes talk through gloo."""
     count, index = os.environ.get("JAX_NUM_PROCESSES"), os.environ.get("JAX_PROCESS_ID")
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(num_processes=int(count) if count else None,
-                               process_id=int(index) if index else None)
+    jax.distributed.initialize(
+        num_processes=int(count) if count else None, process_id=int(index) if index else None
+    )
     # Arrays made without a device (the env's model, the inits) must stay on this host.
     jax.config.update("jax_default_device", jax.local_devices()[0])
 
@@ -472,10 +534,12 @@ def fetch(tree: Any) -> Any:
     if jax.process_count() == 1:
         return jax.device_get(tree)
     from jax.experimental import multihost_utils
+
     return multihost_utils.process_allgather(tree, tiled=True)
 
 
 # === Checkpoints =============================================================================
+
 
 class CheckpointError(Exception):
     """A checkpoint file is missing, damaged or does not match what the caller expects."""
@@ -485,13 +549,27 @@ class CheckpointError(Exception):
 # and applied forces, and the constraint solver's warm start). The step's forward pass
 # recomputes every other field (kinematics, inertia, contacts, constraint Jacobians: 97% of a
 # humanoid's 30.5 kB of mjx.Data per env) before using it, so checkpoints leave them out.
-MJX_STATE_FIELDS = ("time", "qpos", "qvel", "act", "history", "plugin_state", "qacc_warmstart",
-                    "ctrl", "qfrc_applied", "xfrc_applied", "eq_active", "mocap_pos",
-                    "mocap_quat", "userdata")
+MJX_STATE_FIELDS = (
+    "time",
+    "qpos",
+    "qvel",
+    "act",
+    "history",
+    "plugin_state",
+    "qacc_warmstart",
+    "ctrl",
+    "qfrc_applied",
+    "xfrc_applied",
+    "eq_active",
+    "mocap_pos",
+    "mocap_quat",
+    "userdata",
+)
 
 
 def _is_mjx_data(x: Any) -> bool:
     from mujoco import mjx
+
     return isinstance(x, mjx.Data)
 
 
@@ -499,14 +577,17 @@ def resume_state(tree: Any) -> Any:
     """`tree` with every mjx.Data cut down to a dict of its MJX_STATE_FIELDS."""
     return jax.tree_util.tree_map(
         lambda x: {f: getattr(x, f) for f in MJX_STATE_FIELDS} if _is_mjx_data(x) else x,
-        tree, is_leaf=_is_mjx_data)
+        tree,
+        is_leaf=_is_mjx_data,
+    )
 
 
 def with_resume_state(like: Any, state: Any) -> Any:
     """`like` with the values of `state` (a resume_state tree) put in; the fields that the
     next step recomputes keep like's values."""
-    return jax.tree_util.tree_map(lambda x, s: x.replace(**s) if _is_mjx_data(x) else s,
-                                  like, state, is_leaf=_is_mjx_data)
+    return jax.tree_util.tree_map(
+        lambda x, s: x.replace(**s) if _is_mjx_data(x) else s, like, state, is_leaf=_is_mjx_data
+    )
 
 
 def save_checkpoint(path: str | os.PathLike, tree: Any, meta: dict) -> None:
@@ -549,14 +630,18 @@ def load_checkpoint(path: str | os.PathLike, like: Any) -> tuple[Any, dict]:
     expected, treedef = jax.tree_util.tree_flatten_with_path(resume_state(full))
     names = [jax.tree_util.keystr(key_path) for key_path, _ in expected]
     if names != header["leaf_names"]:
-        raise CheckpointError(f"checkpoint {path} holds a different tree than expected "
-                              f"({len(header['leaf_names'])} leaves, expected {len(names)})")
+        raise CheckpointError(
+            f"checkpoint {path} holds a different tree than expected "
+            f"({len(header['leaf_names'])} leaves, expected {len(names)})"
+        )
     for name, (_, want), got in zip(names, expected, stored):
         if not hasattr(want, "dtype"):  # like may hold shapes (jax.eval_shape) or arrays
             want = np.asarray(want)
         if tuple(want.shape) != got.shape or want.dtype != got.dtype:
-            raise CheckpointError(f"checkpoint {path}: leaf {name} is {got.dtype}{list(got.shape)},"
-                                  f" expected {want.dtype}{list(want.shape)}")
+            raise CheckpointError(
+                f"checkpoint {path}: leaf {name} is {got.dtype}{list(got.shape)},"
+                f" expected {want.dtype}{list(want.shape)}"
+            )
     tree = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in stored])
     return with_resume_state(full, tree), header["meta"]
 
@@ -589,8 +674,15 @@ def load_run_checkpoint(run_dir: Path, like: Any, model: str) -> tuple[Any, dict
 #   devices); its MuJoCo states are checkpointed as resume_state;
 # - optionally edge_functions(layer, x, cfg), for edges.png (the KAN files).
 
-CLI_ERRORS = (ValueError, FileNotFoundError, FileExistsError, KeyError, json.JSONDecodeError,
-              CheckpointError, FloatingPointError)
+CLI_ERRORS = (
+    ValueError,
+    FileNotFoundError,
+    FileExistsError,
+    KeyError,
+    json.JSONDecodeError,
+    CheckpointError,
+    FloatingPointError,
+)
 
 
 def report_error(err: Exception) -> int:
@@ -613,16 +705,30 @@ def validate_flags(cfg: Any) -> None:
     """ValueError with one clear sentence for shared flags that cannot run (the network's
     own flags are each rpo file's validate_network)."""
     resolve_task(cfg.task)
-    for name in ("num_seeds", "total_steps", "num_envs", "num_eval_envs", "eval_every",
-                 "unroll_length", "num_minibatches", "accumulate", "update_epochs", "episode_length"):
+    for name in (
+        "num_seeds",
+        "total_steps",
+        "num_envs",
+        "num_eval_envs",
+        "eval_every",
+        "unroll_length",
+        "num_minibatches",
+        "accumulate",
+        "update_epochs",
+        "episode_length",
+    ):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"{flag_name(name)} must be positive, got {getattr(cfg, name)}")
     if cfg.batch_size % cfg.num_minibatches:
-        raise ValueError(f"num_envs x unroll_length = {cfg.batch_size} is not divisible into "
-                         f"{cfg.num_minibatches} minibatches")
+        raise ValueError(
+            f"num_envs x unroll_length = {cfg.batch_size} is not divisible into "
+            f"{cfg.num_minibatches} minibatches"
+        )
     if cfg.num_minibatches % cfg.accumulate:
-        raise ValueError(f"--num-minibatches {cfg.num_minibatches} is not a multiple of "
-                         f"--accumulate {cfg.accumulate}")
+        raise ValueError(
+            f"--num-minibatches {cfg.num_minibatches} is not a multiple of "
+            f"--accumulate {cfg.accumulate}"
+        )
     if cfg.target_kl < 0:
         raise ValueError(f"--target-kl must be >= 0 (0: off), got {cfg.target_kl}")
     if cfg.policy_lr_scale <= 0:
@@ -636,8 +742,11 @@ def validate_flags(cfg: Any) -> None:
 def count_params(tree: Any, leave_out: tuple[str, ...] = ()) -> int:
     """Parameters in a pytree of arrays, skipping the leaves whose dict key is in leave_out."""
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    return sum(int(np.prod(x.shape)) for path, x in leaves
-               if getattr(path[-1], "key", None) not in leave_out)
+    return sum(
+        int(np.prod(x.shape))
+        for path, x in leaves
+        if getattr(path[-1], "key", None) not in leave_out
+    )
 
 
 def width_for_budget(sizes_at: Callable[[int], tuple[int, int]], targets: tuple[int, int]) -> int:
@@ -664,8 +773,10 @@ class OneLineParser(argparse.ArgumentParser):
                 continue
             longer = [s for s in known if s.startswith(word)]
             if longer:
-                self.error(f"{word} is not a flag (abbreviations are refused): write it in full, "
-                           f"e.g. {longer[0]}")
+                self.error(
+                    f"{word} is not a flag (abbreviations are refused): write it in full, "
+                    f"e.g. {longer[0]}"
+                )
 
 
 def merge_presets(core: dict[str, dict], network: dict[str, dict]) -> dict[str, dict]:
@@ -675,6 +786,7 @@ def merge_presets(core: dict[str, dict], network: dict[str, dict]) -> dict[str, 
 
 def preset_help(presets: dict[str, dict]) -> str:
     """--preset's help text: each preset's name and the flags it sets."""
+
     def as_flags(values: dict) -> str:
         words = []
         for name, value in values.items():
@@ -684,8 +796,10 @@ def preset_help(presets: dict[str, dict]) -> str:
                 words.append(f"{flag_name(name)} {value}")
         return " ".join(words)
 
-    return ("flag values set together, an explicit flag wins; " + "; ".join(
-        f"{name}: {as_flags(values) or 'the defaults shown here'}" for name, values in presets.items()))
+    return "flag values set together, an explicit flag wins; " + "; ".join(
+        f"{name}: {as_flags(values) or 'the defaults shown here'}"
+        for name, values in presets.items()
+    )
 
 
 def field_parser_type(hint: Any) -> type:
@@ -701,13 +815,23 @@ def field_parser_type(hint: Any) -> type:
 def config_parser(config_cls: type, description: str, defaults: dict) -> argparse.ArgumentParser:
     """One flag per Config field with its help text; defaults maps field name -> default
     (argparse.SUPPRESS everywhere: only the flags given appear in the parsed namespace)."""
-    parser = OneLineParser(description=description, allow_abbrev=False,
-                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--resume", default=None, metavar="RUN_DIR",
-                        help="continue this run from its checkpoint (its saved flags are used)")
-    parser.add_argument("--distributed", action="store_true",
-                        help="multi-host run: jax.distributed.initialize() first (docs/design.md); "
-                             "needs --run-dir or --resume on a filesystem every host sees")
+    parser = OneLineParser(
+        description=description,
+        allow_abbrev=False,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument(
+        "--resume",
+        default=None,
+        metavar="RUN_DIR",
+        help="continue this run from its checkpoint (its saved flags are used)",
+    )
+    parser.add_argument(
+        "--distributed",
+        action="store_true",
+        help="multi-host run: jax.distributed.initialize() first (docs/design.md); "
+        "needs --run-dir or --resume on a filesystem every host sees",
+    )
     hints = typing.get_type_hints(config_cls)
     for field in dataclasses.fields(config_cls):
         kind = field_parser_type(hints[field.name])
@@ -715,13 +839,18 @@ def config_parser(config_cls: type, description: str, defaults: dict) -> argpars
             how = {"action": argparse.BooleanOptionalAction}
         else:
             how = {"type": kind, "choices": field.metadata.get("choices")}
-        parser.add_argument(flag_name(field.name), default=defaults[field.name],
-                            help=field.metadata["help"], **how)
+        parser.add_argument(
+            flag_name(field.name), default=defaults[field.name], help=field.metadata["help"], **how
+        )
     return parser
 
 
-def parse_args(config_cls: type, argv: list[str] | None = None, description: str = "",
-               presets: dict[str, dict] | None = None) -> tuple[Any, dict, str | None, bool]:
+def parse_args(
+    config_cls: type,
+    argv: list[str] | None = None,
+    description: str = "",
+    presets: dict[str, dict] | None = None,
+) -> tuple[Any, dict, str | None, bool]:
     """(config, the flags given explicitly, --resume RUN_DIR or None, --distributed).
     --preset NAME (a Config field) makes presets[NAME]'s values the defaults, so a flag given
     explicitly still wins. Abbreviated flags are refused: argparse would take --total-step
@@ -744,8 +873,17 @@ def parse_args(config_cls: type, argv: list[str] | None = None, description: str
 # Flags that may differ when a run is resumed: where it lives and how long it goes on.
 RESUMABLE_CHANGES = ("run_dir", "total_steps")
 # What config.json holds besides the flags (see run_config).
-DERIVED_KEYS = {"model", "algorithm", "hidden", "policy_params", "value_params", "knot_params",
-                "preset_flags", "provenance", "resumed"}
+DERIVED_KEYS = {
+    "model",
+    "algorithm",
+    "hidden",
+    "policy_params",
+    "value_params",
+    "knot_params",
+    "preset_flags",
+    "provenance",
+    "resumed",
+}
 
 
 def resume_config(config_cls: type, run_dir: Path, overrides: dict) -> tuple[Any, str]:
@@ -754,15 +892,20 @@ def resume_config(config_cls: type, run_dir: Path, overrides: dict) -> tuple[Any
     saved = read_run_config(run_dir)
     names = {f.name for f in dataclasses.fields(config_cls)}
     if saved.get("model") is None or not set(saved) - DERIVED_KEYS <= names:
-        raise CheckpointError(f"cannot resume: {run_dir} was written by another model "
-                              f"({saved.get('model')}), not by this file")
+        raise CheckpointError(
+            f"cannot resume: {run_dir} was written by another model "
+            f"({saved.get('model')}), not by this file"
+        )
     cfg = config_cls(**{k: saved[k] for k in names if k in saved})
     for name, value in overrides.items():
         if name not in RESUMABLE_CHANGES and value != getattr(cfg, name):
-            raise ValueError(f"{flag_name(name)} {value} differs from the resumed run's "
-                             f"{getattr(cfg, name)}; only {', '.join(RESUMABLE_CHANGES)} may change")
-    cfg = dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if k in RESUMABLE_CHANGES},
-                              run_dir=str(run_dir))
+            raise ValueError(
+                f"{flag_name(name)} {value} differs from the resumed run's "
+                f"{getattr(cfg, name)}; only {', '.join(RESUMABLE_CHANGES)} may change"
+            )
+    cfg = dataclasses.replace(
+        cfg, **{k: v for k, v in overrides.items() if k in RESUMABLE_CHANGES}, run_dir=str(run_dir)
+    )
     return cfg, saved["model"]
 
 
@@ -771,10 +914,15 @@ def run_config(trainer: Any) -> dict:
     (for `edges` and `video`), the width, the counts, the flags its preset set and where the
     run came from (provenance)."""
     module = algorithm_module(trainer)
-    return {**dataclasses.asdict(trainer.cfg), "model": trainer.model,
-            "algorithm": Path(module.__file__).stem, "hidden": trainer.hidden, **trainer.sizes,
-            "preset_flags": module.PRESETS[trainer.cfg.preset],
-            "provenance": provenance(module.__file__)}
+    return {
+        **dataclasses.asdict(trainer.cfg),
+        "model": trainer.model,
+        "algorithm": Path(module.__file__).stem,
+        "hidden": trainer.hidden,
+        **trainer.sizes,
+        "preset_flags": module.PRESETS[trainer.cfg.preset],
+        "provenance": provenance(module.__file__),
+    }
 
 
 def check_finite(metrics: dict, runner: Any, env_steps: int, run_dir: Path) -> None:
@@ -783,8 +931,10 @@ def check_finite(metrics: dict, runner: Any, env_steps: int, run_dir: Path) -> N
     if not all(np.isfinite(x).all() for x in jax.tree_util.tree_leaves(runner.params)):
         bad.append("parameters")
     if bad:
-        raise FloatingPointError(f"non-finite {', '.join(bad)} in the chunk ending at env step "
-                                 f"{env_steps:,}; the last good checkpoint is kept in {run_dir}")
+        raise FloatingPointError(
+            f"non-finite {', '.join(bad)} in the chunk ending at env step "
+            f"{env_steps:,}; the last good checkpoint is kept in {run_dir}"
+        )
 
 
 def seed_sharding(cfg: Any, runner: Any) -> tuple[Any, Any]:
@@ -801,19 +951,26 @@ def seed_sharding(cfg: Any, runner: Any) -> tuple[Any, Any]:
         one = jax.sharding.SingleDeviceSharding(devices[0])
         return jax.tree_util.tree_map(lambda _: one, runner), one
     mesh = jax.sharding.Mesh(np.array(devices), ("devices",))
-    by_seed, by_env, replicated = (jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(*axes))
-                                   for axes in (("devices",), (None, "devices"), ()))
+    by_seed, by_env, replicated = (
+        jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(*axes))
+        for axes in (("devices",), (None, "devices"), ())
+    )
     if cfg.num_seeds % len(devices) == 0:
         return jax.tree_util.tree_map(lambda _: by_seed, runner), replicated
     if cfg.num_seeds == 1 and cfg.num_envs % len(devices) == 0:
+
         def env_leaf(x):  # (seed, env, ...) leaves are split on the env axis
             return by_env if x.ndim >= 2 and x.shape[1] == cfg.num_envs else replicated
 
-        on_envs = {"env_state": jax.tree_util.tree_map(env_leaf, runner.env_state),
-                   "obs": env_leaf(runner.obs)}  # the rest (params, optimiser, keys) replicated
+        on_envs = {
+            "env_state": jax.tree_util.tree_map(env_leaf, runner.env_state),
+            "obs": env_leaf(runner.obs),
+        }  # the rest (params, optimiser, keys) replicated
         return jax.tree_util.tree_map(lambda _: replicated, runner)._replace(**on_envs), replicated
-    raise ValueError(f"--num-seeds {cfg.num_seeds} and --num-envs {cfg.num_envs} cannot be "
-                     f"split over {len(devices)} devices")
+    raise ValueError(
+        f"--num-seeds {cfg.num_seeds} and --num-envs {cfg.num_envs} cannot be "
+        f"split over {len(devices)} devices"
+    )
 
 
 def steps_per_chunk(cfg: Any) -> int:
@@ -847,8 +1004,17 @@ class RunLog:
     keeping every record (history) and the last evaluation's episode and state (for the
     edges picture). Process 0 alone writes."""
 
-    def __init__(self, trainer: Any, run_dir: Path, config: dict, history: list[dict],
-                 evaluate: Callable, sharding: Any, compile_seconds: float, start: float):
+    def __init__(
+        self,
+        trainer: Any,
+        run_dir: Path,
+        config: dict,
+        history: list[dict],
+        evaluate: Callable,
+        sharding: Any,
+        compile_seconds: float,
+        start: float,
+    ):
         cfg = self.cfg = trainer.cfg
         self.run_dir, self.config, self.history, self.evaluate = run_dir, config, history, evaluate
         self.sharding, self.compile_seconds, self.start = sharding, compile_seconds, start
@@ -871,23 +1037,41 @@ class RunLog:
         self.runner = fetch(resume_state(runner))  # what a checkpoint keeps
         check_finite(metrics, self.runner, env_steps, self.run_dir)
         sps = self.progress.sps(env_steps)
-        records = [{"seed": cfg.seed + s, "env_steps": env_steps, "wall_time": time.time() - self.start,
-                    "sps": sps, "compile_seconds": self.compile_seconds, **timing,
-                    "learning_rate": cfg.learning_rate, "device": jax.devices()[0].device_kind,
-                    **{k: plain(v[s]) for k, v in {**stats, **metrics}.items()}}
-                   for s in range(cfg.num_seeds)]
+        records = [
+            {
+                "seed": cfg.seed + s,
+                "env_steps": env_steps,
+                "wall_time": time.time() - self.start,
+                "sps": sps,
+                "compile_seconds": self.compile_seconds,
+                **timing,
+                "learning_rate": cfg.learning_rate,
+                "device": jax.devices()[0].device_kind,
+                **{k: plain(v[s]) for k, v in {**stats, **metrics}.items()},
+            }
+            for s in range(cfg.num_seeds)
+        ]
         self.history.extend(records)
         if self.writes:
-            save_checkpoint(self.run_dir / "checkpoint.npz", self.runner,
-                            {"env_steps": env_steps, "model": self.config["model"],
-                             "config": dataclasses.asdict(cfg), "metrics": self.history})
+            save_checkpoint(
+                self.run_dir / "checkpoint.npz",
+                self.runner,
+                {
+                    "env_steps": env_steps,
+                    "model": self.config["model"],
+                    "config": dataclasses.asdict(cfg),
+                    "metrics": self.history,
+                },
+            )
             for record in records:
                 append_metrics(self.run_dir, record)
         self.log(self.progress.line(env_steps, records), flush=True)
         if cfg.num_seeds > 1:
             for record in records:
-                self.log(f"    seed {record['seed']}: eval return {record['eval_return_mean']:.2f}"
-                         f" ± {record['eval_return_std']:.2f} over its episodes")
+                self.log(
+                    f"    seed {record['seed']}: eval return {record['eval_return_mean']:.2f}"
+                    f" ± {record['eval_return_std']:.2f} over its episodes"
+                )
 
 
 def open_run(trainer: Any, resume: bool) -> tuple[Any, Path, dict, list[dict]]:
@@ -913,23 +1097,29 @@ def header_lines(trainer: Any, config: dict, run_dir: Path, done_chunks: int | N
     """What the run is: its model, sizes, batch, chunks, devices and run dir."""
     cfg, chunks, resume = trainer.cfg, num_chunks(trainer.cfg), done_chunks is not None
     knots = f" (knots {config['knot_params']:,} of them)" if config["knot_params"] else ""
-    return [f"{config['model']} ({config['algorithm']}.py) on {trainer.env.name}: hidden "
-            f"{trainer.hidden}, policy {config['policy_params']:,} params, value "
-            f"{config['value_params']:,} params" + knots,
-            f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs x {cfg.unroll_length} steps per "
-            f"batch; {chunks} chunks of {steps_per_chunk(cfg):,} steps = "
-            f"{chunks * steps_per_chunk(cfg):,} steps per seed on {jax.device_count()} device(s); "
-            f"run dir {run_dir}" + (f"; resuming after chunk {done_chunks}" if resume else "")]
+    return [
+        f"{config['model']} ({config['algorithm']}.py) on {trainer.env.name}: hidden "
+        f"{trainer.hidden}, policy {config['policy_params']:,} params, value "
+        f"{config['value_params']:,} params" + knots,
+        f"{cfg.num_seeds} seed(s) x {cfg.num_envs} envs x {cfg.unroll_length} steps per "
+        f"batch; {chunks} chunks of {steps_per_chunk(cfg):,} steps = "
+        f"{chunks * steps_per_chunk(cfg):,} steps per seed on {jax.device_count()} device(s); "
+        f"run dir {run_dir}" + (f"; resuming after chunk {done_chunks}" if resume else ""),
+    ]
 
 
 def compile_programs(trainer: Any, runner: Any, sharding: Any, replicated: Any):
     """(train_chunk, evaluate), both vmapped over the seeds, jitted for these shardings and
     compiled ahead of the loop (so the first chunk's time is training, not compiling)."""
-    train_chunk = jax.jit(jax.vmap(trainer.train_chunk), out_shardings=(sharding, replicated)
-                          ).lower(runner).compile()
+    train_chunk = (
+        jax.jit(jax.vmap(trainer.train_chunk), out_shardings=(sharding, replicated))
+        .lower(runner)
+        .compile()
+    )
     keys = put_global(eval_keys(trainer.cfg, 0), sharding.key)
-    evaluate = jax.jit(jax.vmap(trainer.evaluate), out_shardings=replicated
-                       ).lower(runner, keys).compile()
+    evaluate = (
+        jax.jit(jax.vmap(trainer.evaluate), out_shardings=replicated).lower(runner, keys).compile()
+    )
     return train_chunk, evaluate
 
 
@@ -937,17 +1127,27 @@ def finish_run(trainer: Any, run: RunLog) -> None:
     """The closing line, the learning curve and (KAN models) seed 0's edges on its last
     evaluation episode."""
     history = run.history
-    first, last = (np.mean([r["eval_return_mean"] for r in history if r["env_steps"] == s])
-                   for s in (history[0]["env_steps"], history[-1]["env_steps"]))
-    run.log(f"eval return {first:.2f} at step {history[0]['env_steps']:,} -> {last:.2f} at step "
-            f"{history[-1]['env_steps']:,}" + (" (mean over seeds)" if trainer.cfg.num_seeds > 1 else ""))
+    first, last = (
+        np.mean([r["eval_return_mean"] for r in history if r["env_steps"] == s])
+        for s in (history[0]["env_steps"], history[-1]["env_steps"])
+    )
+    run.log(
+        f"eval return {first:.2f} at step {history[0]['env_steps']:,} -> {last:.2f} at step "
+        f"{history[-1]['env_steps']:,}"
+        + (" (mean over seeds)" if trainer.cfg.num_seeds > 1 else "")
+    )
     if run.writes:
         plot_learning_curve(run.run_dir)
         module = algorithm_module(trainer)
         if hasattr(module, "edge_functions") and run.episode is not None:
-            write_edges(module, trainer, seed_slice(run.runner.params),
-                        seed_slice(run.runner.obs_stats), seed_slice(run.episode),
-                        run.run_dir / "edges.png")
+            write_edges(
+                module,
+                trainer,
+                seed_slice(run.runner.params),
+                seed_slice(run.runner.obs_stats),
+                seed_slice(run.episode),
+                run.run_dir / "edges.png",
+            )
     run.log(f"done in {format_seconds(time.time() - run.start)}; wrote {run.run_dir}")
 
 
@@ -980,8 +1180,13 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
     return runner, run_dir
 
 
-def run_main(config_cls: type, make_train: Callable[[Any], Any], description: str,
-             presets: dict[str, dict], argv: list[str] | None = None) -> int:
+def run_main(
+    config_cls: type,
+    make_train: Callable[[Any], Any],
+    description: str,
+    presets: dict[str, dict],
+    argv: list[str] | None = None,
+) -> int:
     """An rpo_*.py file's command line: parse, resume or start, train; 0, or 2 with one
     `error:` line for bad input, a refused resume or a non-finite run."""
     cfg, given, resume, distributed = parse_args(config_cls, argv, description, presets)
@@ -990,8 +1195,10 @@ def run_main(config_cls: type, make_train: Callable[[Any], Any], description: st
             refuse_existing_run_dir(cfg.run_dir)  # host refuses, not process 0 alone
         if distributed:
             if not (resume or cfg.run_dir):  # a default name holds each host's own clock
-                raise ValueError("--distributed needs --run-dir (or --resume) on a filesystem "
-                                 "that every host sees")
+                raise ValueError(
+                    "--distributed needs --run-dir (or --resume) on a filesystem "
+                    "that every host sees"
+                )
             init_distributed()
         if resume:  # the saved flags; the checkpoint's model is checked when it is read
             cfg = resume_config(config_cls, Path(resume), given)[0]
@@ -1003,6 +1210,7 @@ def run_main(config_cls: type, make_train: Callable[[Any], Any], description: st
 
 # === The learning curve a run draws ==========================================================
 # (analyze.py plot draws several runs side by side with the same pieces)
+
 
 def run_records(run_dir: str | os.PathLike) -> tuple[dict, list[dict]]:
     """(config.json, metrics records) of a run directory; a record without a seed takes its
@@ -1016,8 +1224,13 @@ def seed_curves(records: list[dict]) -> list[tuple[np.ndarray, np.ndarray]]:
     by_seed: dict[Any, list[dict]] = {}
     for record in records:
         by_seed.setdefault(record.get("seed"), []).append(record)
-    return [(np.array([r["env_steps"] for r in seed], float),
-             np.array([r["eval_return_mean"] for r in seed], float)) for seed in by_seed.values()]
+    return [
+        (
+            np.array([r["env_steps"] for r in seed], float),
+            np.array([r["eval_return_mean"] for r in seed], float),
+        )
+        for seed in by_seed.values()
+    ]
 
 
 def aggregate(curves: list[tuple[np.ndarray, np.ndarray]]):
@@ -1031,8 +1244,10 @@ def aggregate(curves: list[tuple[np.ndarray, np.ndarray]]):
 def pyplot():
     """matplotlib.pyplot on the Agg backend: pictures are files, no display is needed."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
@@ -1041,11 +1256,11 @@ def draw_curve(ax: Any, model: str, curves: list, records: list[dict]) -> None:
     seed's (its records) shaded over its evaluation episodes' min-max instead."""
     steps, mean, low, high = aggregate(curves)
     if len(curves) == 1:  # the mean where a record has no min/max
-        seen = records[:len(steps)]
+        seen = records[: len(steps)]
         low = np.array([r.get("eval_return_min", r["eval_return_mean"]) for r in seen], float)
         high = np.array([r.get("eval_return_max", r["eval_return_mean"]) for r in seen], float)
     label = f"{model}: {seeds_text(len(curves))}, min-max over "
-    line, = ax.plot(steps / 1e6, mean, label=label + ("seeds" if len(curves) > 1 else "episodes"))
+    (line,) = ax.plot(steps / 1e6, mean, label=label + ("seeds" if len(curves) > 1 else "episodes"))
     ax.fill_between(steps / 1e6, low, high, color=line.get_color(), alpha=0.2)
 
 
@@ -1075,14 +1290,18 @@ def plot_learning_curve(run_dir: str | os.PathLike, out: str | os.PathLike | Non
     # an rpo file's run (its config names the file) evaluates the mean action, brax_ppo.py's
     # samples the policy unless --deterministic-eval
     policy = "mean" if "algorithm" in config or config.get("deterministic_eval") else "sampled"
-    finish_axes(ax, panel_title(config["task"], config["model"], len(curves)),
-                f"eval episode return ({policy} action)")
+    finish_axes(
+        ax,
+        panel_title(config["task"], config["model"], len(curves)),
+        f"eval episode return ({policy} action)",
+    )
     fig.tight_layout()
     fig.savefig(out or Path(run_dir) / "learning_curve.png", dpi=120)
     plt.close(fig)
 
 
 # === The edges picture a KAN run draws: its actor's first-layer edge functions ===============
+
 
 def algorithm_module(trainer: Any):
     """The rpo_*.py module that built `trainer` (its Config's module)."""
@@ -1094,8 +1313,9 @@ def seed_slice(tree: Any, seed: int = 0) -> Any:
     return jax.tree_util.tree_map(lambda x: x[seed], tree)
 
 
-def edge_curves(module: Any, actor: dict, stats: ObsStats, obs: jax.Array, cfg: Any,
-                points: int = 200) -> dict:
+def edge_curves(
+    module: Any, actor: dict, stats: ObsStats, obs: jax.Array, cfg: Any, points: int = 200
+) -> dict:
     """The actor's first layer over the observations `obs` (T, I) of one episode: what each
     edge saw (inputs (T, I)), phi_io on a grid over that range (grid (points, I), phi
     (points, I, O)), and importance (I, O), the spread (std) of phi_io over the episode,
@@ -1105,8 +1325,12 @@ def edge_curves(module: Any, actor: dict, stats: ObsStats, obs: jax.Array, cfg: 
     low, high = inputs.min(0), inputs.max(0)
     pad = jnp.where(high - low > 1e-6, 0.0, 0.5)  # an input that never moved: a unit window
     grid = (low - pad) + (high - low + 2 * pad) * jnp.linspace(0.0, 1.0, points)[:, None]
-    curves = {"inputs": inputs, "grid": grid, "phi": edges["phi"](grid),
-              "importance": edges["phi"](inputs).std(0)}
+    curves = {
+        "inputs": inputs,
+        "grid": grid,
+        "phi": edges["phi"](grid),
+        "importance": edges["phi"](inputs).std(0),
+    }
     curves.update({k: edges[k] for k in ("knots", "initial_knots") if k in edges})
     return jax.device_get(curves)
 
@@ -1145,12 +1369,15 @@ def plot_edges(curves: dict, out: str | os.PathLike, title: str, top: int = 16) 
         ax.set_title(f"obs {i} -> hidden {o} (spread {importance[i, o]:.3f})", fontsize=8)
         ax.tick_params(labelsize=7)
         ax.set_xlim(curves["grid"][0, i], curves["grid"][-1, i])
-    for ax in axes[len(order):]:
+    for ax in axes[len(order) :]:
         ax.axis("off")
-    for ax in axes[len(order) - cols:len(order)]:
+    for ax in axes[len(order) - cols : len(order)]:
         ax.set_xlabel("edge input u (normalised obs, after any LayerNorm)", fontsize=7)
-    left.suptitle(f"{title}: top {len(order)} edges of the actor's first layer, phi(u) over one "
-                  "evaluation episode (grey: inputs; red: knots, dotted: initial)", fontsize=9)
+    left.suptitle(
+        f"{title}: top {len(order)} edges of the actor's first layer, phi(u) over one "
+        "evaluation episode (grey: inputs; red: knots, dotted: initial)",
+        fontsize=9,
+    )
     ax = right.subplots()
     image = ax.imshow(importance.T, aspect="auto", cmap="viridis", interpolation="nearest")
     ax.set(xlabel="observation index", ylabel="hidden unit")
@@ -1160,9 +1387,16 @@ def plot_edges(curves: dict, out: str | os.PathLike, title: str, top: int = 16) 
     plt.close(fig)
 
 
-def write_edges(module: Any, trainer: Any, params: dict, stats: ObsStats, episode: dict,
-                out: str | os.PathLike, top: int = 16) -> None:
+def write_edges(
+    module: Any,
+    trainer: Any,
+    params: dict,
+    stats: ObsStats,
+    episode: dict,
+    out: str | os.PathLike,
+    top: int = 16,
+) -> None:
     """edges.png of one seed's actor on one recorded evaluation episode."""
-    obs = episode["obs"][:max(int(episode["length"]), 1)]
+    obs = episode["obs"][: max(int(episode["length"]), 1)]
     curves = edge_curves(module, params["actor"], stats, obs, trainer.cfg)
     plot_edges(curves, out, f"{trainer.model} on {trainer.env.name}", top)

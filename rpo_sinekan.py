@@ -21,30 +21,49 @@ import common
 # === Config ==================================================================================
 
 # The paper's per-task settings (stand / walk / run); any other task uses walk's.
-TASK_DEFAULTS = {"stand": {"zeta": 0.001, "ent_coef": 3e-3, "learning_rate": 2e-5},
-                 "walk": {"zeta": 0.1, "ent_coef": 2e-3, "learning_rate": 1e-3},
-                 "run": {"zeta": 0.2, "ent_coef": 2e-3, "learning_rate": 1e-3}}
+TASK_DEFAULTS = {
+    "stand": {"zeta": 0.001, "ent_coef": 3e-3, "learning_rate": 2e-5},
+    "walk": {"zeta": 0.1, "ent_coef": 2e-3, "learning_rate": 1e-3},
+    "run": {"zeta": 0.2, "ent_coef": 2e-3, "learning_rate": 1e-3},
+}
 
 # --preset NAME sets these flags together, an explicit flag wins (docs/tuning.md); the core's
 # are the same in every rpo file. paper: the defaults below. brax: Playground's Brax PPO for DM
 # Control in this core's flags (the parity check), minibatch num_envs / 2 x 30 and 16 epochs:
 # as many gradient steps per env step. tuned: what the ablation found best for the KAN models.
-BRAX = {"gamma": 0.995, "unroll_length": 30, "num_minibatches": 2, "accumulate": 1,
-        "update_epochs": 16, "ent_coef": 0.01, "clip_eps": 0.3, "zeta": 0.0, "learning_rate": 1e-3,
-        "normalize_rewards": False, "reward_scale": 10.0, "clip_value": False,
-        "weight_decay": 0.0, "max_grad_norm": 0.0, "adam_b2": 0.999}
+BRAX = {
+    "gamma": 0.995,
+    "unroll_length": 30,
+    "num_minibatches": 2,
+    "accumulate": 1,
+    "update_epochs": 16,
+    "ent_coef": 0.01,
+    "clip_eps": 0.3,
+    "zeta": 0.0,
+    "learning_rate": 1e-3,
+    "normalize_rewards": False,
+    "reward_scale": 10.0,
+    "clip_value": False,
+    "weight_decay": 0.0,
+    "max_grad_norm": 0.0,
+    "adam_b2": 0.999,
+}
 CORE_PRESETS = {"paper": {}, "brax": BRAX, "tuned": {**BRAX, "tanh_mean": True}}
 # tuned's network part: first actions near 0, hidden layers that see the input, low frequencies
-PRESETS = common.merge_presets(CORE_PRESETS, {"tuned": {
-    "head_scale": 0.01, "amplitude_init": "fan-in", "freq_init": "low"}})
+PRESETS = common.merge_presets(
+    CORE_PRESETS, {"tuned": {"head_scale": 0.01, "amplitude_init": "fan-in", "freq_init": "low"}}
+)
 
 _flag = common.flag  # a field with its --help text
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    task: str = _flag("stand", "stand, walk, run (MuJoCo Playground humanoids) or any playground "
-                               "DM Control Suite name, e.g. CartpoleSwingup")
+    task: str = _flag(
+        "stand",
+        "stand, walk, run (MuJoCo Playground humanoids) or any playground "
+        "DM Control Suite name, e.g. CartpoleSwingup",
+    )
     preset: str = _flag("paper", common.preset_help(PRESETS), choices=tuple(PRESETS))
     seed: int = _flag(0, "random seed (seeds seed .. seed + num_seeds - 1 with --num-seeds)")
     num_seeds: int = _flag(1, "independent seeds trained together in one program (vmap)")
@@ -56,62 +75,106 @@ class Config:
     num_minibatches: int = _flag(32, "minibatches per collected batch")
     accumulate: int = _flag(8, "minibatches whose gradients are averaged into one AdamW step")
     update_epochs: int = _flag(1, "passes over each collected batch (the paper: 1, 4 AdamW steps)")
-    target_kl: float = _flag(0.0, "skip a batch's remaining epochs once one ends above this "
-                                  "approx-KL (CleanRL's --target-kl); 0: off, as the paper")
+    target_kl: float = _flag(
+        0.0,
+        "skip a batch's remaining epochs once one ends above this "
+        "approx-KL (CleanRL's --target-kl); 0: off, as the paper",
+    )
     gamma: float = _flag(0.97, "discount")
     gae_lambda: float = _flag(0.95, "GAE lambda")
-    normalize_rewards: bool = _flag(True, "divide rewards by the running std of the discounted "
-                                          "return (CleanRL), so the value clip is in its units")
-    reward_scale: float = _flag(1.0, "multiply rewards by this before GAE (Brax PPO's "
-                                     "reward_scaling; --normalize-rewards divides it out again)")
+    normalize_rewards: bool = _flag(
+        True,
+        "divide rewards by the running std of the discounted "
+        "return (CleanRL), so the value clip is in its units",
+    )
+    reward_scale: float = _flag(
+        1.0,
+        "multiply rewards by this before GAE (Brax PPO's "
+        "reward_scaling; --normalize-rewards divides it out again)",
+    )
     clip_eps: float = _flag(0.2, "PPO ratio clip and value clip")
-    clip_value: bool = _flag(True, "clip the value loss around the rollout's values by clip_eps "
-                                   "(PPO, CleanRL); --no-clip-value: plain squared error (Brax)")
+    clip_value: bool = _flag(
+        True,
+        "clip the value loss around the rollout's values by clip_eps "
+        "(PPO, CleanRL); --no-clip-value: plain squared error (Brax)",
+    )
     vf_coef: float = _flag(0.5, "value loss weight")
     ent_coef: float | None = _flag(None, "entropy bonus (task default 3e-3/2e-3/2e-3)")
-    zeta: float | None = _flag(None, "RPO perturbation z ~ U(-zeta, zeta) (task default "
-                                     "0.001/0.1/0.2)")
-    perturb: str = _flag("rollout", "rollout: the paper's Algorithm 1, actions from N(mu+z, "
-                         "sigma), loss on N(mu, sigma); update: RPO/CleanRL, mu + a fresh z in "
-                         "every loss", choices=("rollout", "update"))
+    zeta: float | None = _flag(
+        None, "RPO perturbation z ~ U(-zeta, zeta) (task default 0.001/0.1/0.2)"
+    )
+    perturb: str = _flag(
+        "rollout",
+        "rollout: the paper's Algorithm 1, actions from N(mu+z, "
+        "sigma), loss on N(mu, sigma); update: RPO/CleanRL, mu + a fresh z in "
+        "every loss",
+        choices=("rollout", "update"),
+    )
     learning_rate: float | None = _flag(None, "AdamW learning rate (task default 2e-5/1e-3/1e-3)")
     adam_b1: float = _flag(0.9, "AdamW beta1")
     adam_b2: float = _flag(0.99, "AdamW beta2")
     adam_eps: float = _flag(1e-8, "AdamW epsilon")
     weight_decay: float = _flag(1e-4, "decoupled weight decay (on weight tensors, ndim >= 2)")
     max_grad_norm: float = _flag(0.5, "gradient-norm clip (0 disables)")
-    clip_grads: str = _flag("global", "what --max-grad-norm bounds: the norm of both networks' "
-                            "gradients together (PPO, CleanRL) or each network's apart "
-                            "(per-network: the value's scale cannot shrink the policy's step)",
-                            choices=("global", "per-network"))
-    policy_lr_scale: float = _flag(1.0, "the actor's learning rate is --learning-rate x this "
-                                        "(the critic's is --learning-rate)")
+    clip_grads: str = _flag(
+        "global",
+        "what --max-grad-norm bounds: the norm of both networks' "
+        "gradients together (PPO, CleanRL) or each network's apart "
+        "(per-network: the value's scale cannot shrink the policy's step)",
+        choices=("global", "per-network"),
+    )
+    policy_lr_scale: float = _flag(
+        1.0, "the actor's learning rate is --learning-rate x this (the critic's is --learning-rate)"
+    )
     tanh_mean: bool = _flag(False, "policy mean = tanh(network output), in the action range")
     min_std: float = _flag(1e-3, "policy std = min_std + (max_std - min_std) sigmoid(raw)")
     max_std: float = _flag(1.0, "upper bound of the policy std (actions live in [-1, 1])")
-    squash: str = _flag("clip", "a Gaussian sample u as the action: clip(u, -1, 1) (CleanRL) or "
-                        "tanh(u) (Brax PPO; entropy bonus of tanh(u))", choices=("clip", "tanh"))
+    squash: str = _flag(
+        "clip",
+        "a Gaussian sample u as the action: clip(u, -1, 1) (CleanRL) or "
+        "tanh(u) (Brax PPO; entropy bonus of tanh(u))",
+        choices=("clip", "tanh"),
+    )
     episode_length: int = _flag(common.EPISODE_LENGTH, "time limit (truncation, bootstrapped)")
-    impl: str = _flag("jax", "MJX implementation: jax (pure MJX, the paper's) or warp "
-                             "(needs warp-lang and a GPU)", choices=("jax", "warp"))
-    run_dir: str | None = _flag(None, "output directory (default runs/<model>-<task>-s<seed>-<time>)")
+    impl: str = _flag(
+        "jax",
+        "MJX implementation: jax (pure MJX, the paper's) or warp (needs warp-lang and a GPU)",
+        choices=("jax", "warp"),
+    )
+    run_dir: str | None = _flag(
+        None, "output directory (default runs/<model>-<task>-s<seed>-<time>)"
+    )
     policy_params: int = _flag(50_000, "target policy parameter count for the automatic width")
     value_params: int = _flag(38_000, "target value parameter count for the automatic width")
     hidden: int | None = _flag(None, "hidden width (default: chosen to fit the two targets)")
     # --- network flags (SineKAN) -------------------------------------------------------------
-    grid: int = _flag(5, "sine terms per edge (frequencies per layer); 5, the paper's (the code's: 8)")
-    layer_norm: bool = _flag(False, "LayerNorm before every SineKAN layer (off as in the "
-                                    "SineKAN code and the paper's baseline)")
-    head_scale: float = _flag(1.0, "the actor's output layer times this at init: 1 as the SineKAN "
-                                   "code (large constant first actions); 0.01 near 0 (docs/tuning.md)")
-    amplitude_init: str = _flag("fan-out", "amplitudes / g / fan_out as the SineKAN code (hidden "
-                                "layers nearly blind to the input), or / g / sqrt(fan_in), an "
-                                "MLP's input sensitivity (docs/tuning.md)",
-                                choices=("fan-out", "fan-in"))
-    freq_init: str = _flag("reference", "frequencies at init: g in the first layer, g / (G+1) after "
-                           "as the SineKAN code (later sines nearly flat over the inputs), g in "
-                           "every layer, or low: g / (G+1) in every layer (docs/tuning.md)",
-                           choices=("reference", "g", "low"))
+    grid: int = _flag(
+        5, "sine terms per edge (frequencies per layer); 5, the paper's (the code's: 8)"
+    )
+    layer_norm: bool = _flag(
+        False,
+        "LayerNorm before every SineKAN layer (off as in the "
+        "SineKAN code and the paper's baseline)",
+    )
+    head_scale: float = _flag(
+        1.0,
+        "the actor's output layer times this at init: 1 as the SineKAN "
+        "code (large constant first actions); 0.01 near 0 (docs/tuning.md)",
+    )
+    amplitude_init: str = _flag(
+        "fan-out",
+        "amplitudes / g / fan_out as the SineKAN code (hidden "
+        "layers nearly blind to the input), or / g / sqrt(fan_in), an "
+        "MLP's input sensitivity (docs/tuning.md)",
+        choices=("fan-out", "fan-in"),
+    )
+    freq_init: str = _flag(
+        "reference",
+        "frequencies at init: g in the first layer, g / (G+1) after "
+        "as the SineKAN code (later sines nearly flat over the inputs), g in "
+        "every layer, or low: g / (G+1) in every layer (docs/tuning.md)",
+        choices=("reference", "g", "low"),
+    )
 
     def resolved(self) -> "Config":
         """Fill the per-task defaults that were left unset."""
@@ -212,18 +275,29 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
     return (x - mean) * jax.lax.rsqrt(var + 1e-5) * scale + bias
 
 
-def init_layer(key: jax.Array, fan_in: int, fan_out: int, cfg: Config, first: bool,
-               scale: float = 1.0) -> dict:
+def init_layer(
+    key: jax.Array, fan_in: int, fan_out: int, cfg: Config, first: bool, scale: float = 1.0
+) -> dict:
     """As the SineKAN code: frequencies g in the first layer, g / (G+1) after (--freq-init g: g,
     low: g / (G+1) in all); amplitudes one draw per edge, N(0, 0.4^2) first, U(-1, 1) after, / g /
     fan_out (--amplitude-init fan-in: / g / sqrt(fan_in)); bias 1 / fan_out; both times scale."""
     g, shape = jnp.arange(1, cfg.grid + 1, dtype=jnp.float32), (fan_in, fan_out, 1)
-    draw = (0.4 * jax.random.normal(key, shape) if first
-            else jax.random.uniform(key, shape, minval=-1.0, maxval=1.0))
-    norm = fan_out if cfg.amplitude_init == "fan-out" else fan_in ** 0.5
-    freq = g if cfg.freq_init == "g" or (first and cfg.freq_init == "reference") else g / (cfg.grid + 1)
-    layer = {"freq": freq, "amplitude": draw / g / norm * scale,
-             "bias": jnp.full(fan_out, scale / fan_out)}
+    draw = (
+        0.4 * jax.random.normal(key, shape)
+        if first
+        else jax.random.uniform(key, shape, minval=-1.0, maxval=1.0)
+    )
+    norm = fan_out if cfg.amplitude_init == "fan-out" else fan_in**0.5
+    freq = (
+        g
+        if cfg.freq_init == "g" or (first and cfg.freq_init == "reference")
+        else g / (cfg.grid + 1)
+    )
+    layer = {
+        "freq": freq,
+        "amplitude": draw / g / norm * scale,
+        "bias": jnp.full(fan_out, scale / fan_out),
+    }
     if cfg.layer_norm:
         layer |= {"ln_scale": jnp.ones(fan_in), "ln_bias": jnp.zeros(fan_in)}
     return layer
@@ -245,16 +319,22 @@ def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
     LayerNorm) and phi: (G, I) -> (G, I, O), every phi_io(u) = sum_g A_iog sin(w_g u + p_ig)."""
     u = layer_norm(x, layer["ln_scale"], layer["ln_bias"]) if cfg.layer_norm else x
     phases = sine_phases(x.shape[-1], cfg.grid)
-    return {"inputs": u, "phi": lambda grid: jnp.einsum(
-        "gij,ioj->gio", sinekan_basis(grid, layer["freq"], phases), layer["amplitude"])}
+    return {
+        "inputs": u,
+        "phi": lambda grid: jnp.einsum(
+            "gij,ioj->gio", sinekan_basis(grid, layer["freq"], phases), layer["amplitude"]
+        ),
+    }
 
 
 def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
     sizes = [in_size, hidden, hidden, out_size]
     scales = [1.0, 1.0, cfg.head_scale if out_size > 1 else 1.0]  # the actor: several outputs
     keys = jax.random.split(key, 3)
-    return {f"layer{i}": init_layer(keys[i], sizes[i], sizes[i + 1], cfg, i == 0, scales[i])
-            for i in range(3)}
+    return {
+        f"layer{i}": init_layer(keys[i], sizes[i], sizes[i + 1], cfg, i == 0, scales[i])
+        for i in range(3)
+    }
 
 
 def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
@@ -267,8 +347,10 @@ def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
 
 # === RPO core (identical in every rpo_*.py file) =============================================
 
-def network_sizes(obs_size: int, action_size: int, hidden: int, cfg: Config,
-                  knots: bool = True) -> tuple[int, int]:
+
+def network_sizes(
+    obs_size: int, action_size: int, hidden: int, cfg: Config, knots: bool = True
+) -> tuple[int, int]:
     """(policy, value) parameter counts from the init's shapes; knots=False: no KNOT_LEAVES."""
     key = jax.random.PRNGKey(0)
     actor = jax.eval_shape(lambda: init_network(key, obs_size, 2 * action_size, hidden, cfg))
@@ -282,7 +364,8 @@ def choose_hidden(obs_size: int, action_size: int, cfg: Config) -> int:
     every parameter but the knot configuration identical, so learnable knots come on top."""
     return common.width_for_budget(
         lambda h: network_sizes(obs_size, action_size, h, cfg, knots=False),
-        (cfg.policy_params, cfg.value_params))
+        (cfg.policy_params, cfg.value_params),
+    )
 
 
 def policy_mean_std(actor: dict, obs: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
@@ -306,7 +389,7 @@ def value_fn(critic: dict, obs: jax.Array, cfg: Config) -> jax.Array:
 
 def gaussian_log_prob(x: jax.Array, mean: jax.Array, std: jax.Array) -> jax.Array:
     z = (x - mean) / std
-    return (-0.5 * z ** 2 - jnp.log(std) - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
+    return (-0.5 * z**2 - jnp.log(std) - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
 
 
 def to_action(u: jax.Array, cfg: Config) -> jax.Array:  # a sample or the mean, into [-1, 1]
@@ -340,8 +423,9 @@ def gae_advantages(rewards, values, next_values, terminated, done, gamma, lam):
         advantage = delta + gamma * lam * keep * next_advantage
         return advantage, advantage
 
-    _, advantages = jax.lax.scan(backward, jnp.zeros_like(values[0]), (deltas, not_done),
-                                 reverse=True)
+    _, advantages = jax.lax.scan(
+        backward, jnp.zeros_like(values[0]), (deltas, not_done), reverse=True
+    )
     return advantages, advantages + values
 
 
@@ -351,8 +435,9 @@ def clipped_policy_loss(logp, logp_old, advantages, clip_eps):
     # overflow to inf and NaN every parameter through the global-norm clip.
     log_ratio = jnp.clip(logp - logp_old, -20.0, 20.0)
     ratio = jnp.exp(log_ratio)
-    surrogate = jnp.minimum(ratio * advantages,
-                            jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps) * advantages)
+    surrogate = jnp.minimum(
+        ratio * advantages, jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps) * advantages
+    )
     clip_fraction = (jnp.abs(ratio - 1) > clip_eps).mean()
     return -surrogate.mean(), approx_kl(logp, logp_old), clip_fraction
 
@@ -387,13 +472,22 @@ def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config, probe=None
     advantage = (batch.advantage - batch.advantage.mean()) / (batch.advantage.std() + 1e-8)
     pg_loss, kl, clip_fraction = clipped_policy_loss(logp, batch.logp_old, advantage, cfg.clip_eps)
     value = value_fn(params["critic"], batch.obs, cfg)
-    v_loss = (clipped_value_loss(value, batch.value_old, batch.ret, cfg.clip_eps) if cfg.clip_value
-              else 0.5 * ((value - batch.ret) ** 2).mean())
+    v_loss = (
+        clipped_value_loss(value, batch.value_old, batch.ret, cfg.clip_eps)
+        if cfg.clip_value
+        else 0.5 * ((value - batch.ret) ** 2).mean()
+    )
     entropy = policy_entropy(mean, std, jax.random.fold_in(key, 1), cfg).mean()
     loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
-    metrics = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy,
-               "approx_kl": kl, "clip_fraction": clip_fraction, "std": std.mean(0),
-               "kl_unperturbed": kl_unperturbed}
+    metrics = {
+        "policy_loss": pg_loss,
+        "value_loss": v_loss,
+        "entropy": entropy,
+        "approx_kl": kl,
+        "clip_fraction": clip_fraction,
+        "std": std.mean(0),
+        "kl_unperturbed": kl_unperturbed,
+    }
     return loss, metrics
 
 
@@ -412,11 +506,13 @@ def adamw_update(grads, state: AdamState, params, learning_rates, decay_mask, cf
     """One AdamW step with a per-leaf learning rate and decay mask (trees like params). Adam
     is elementwise, so a leaf's own rate acts exactly as a separate optimiser for its group."""
     count = state.count + 1
-    mu = jax.tree_util.tree_map(lambda m, g: cfg.adam_b1 * m + (1 - cfg.adam_b1) * g,
-                                state.mu, grads)
-    nu = jax.tree_util.tree_map(lambda v, g: cfg.adam_b2 * v + (1 - cfg.adam_b2) * g * g,
-                                state.nu, grads)
-    mu_correction, nu_correction = 1 - cfg.adam_b1 ** count, 1 - cfg.adam_b2 ** count
+    mu = jax.tree_util.tree_map(
+        lambda m, g: cfg.adam_b1 * m + (1 - cfg.adam_b1) * g, state.mu, grads
+    )
+    nu = jax.tree_util.tree_map(
+        lambda v, g: cfg.adam_b2 * v + (1 - cfg.adam_b2) * g * g, state.nu, grads
+    )
+    mu_correction, nu_correction = 1 - cfg.adam_b1**count, 1 - cfg.adam_b2**count
 
     def step(p, m, v, lr, decay):
         update = (m / mu_correction) / (jnp.sqrt(v / nu_correction) + cfg.adam_eps)
@@ -430,6 +526,7 @@ def param_groups(params: dict, cfg: Config) -> tuple[Any, Any]:
     """Per-leaf learning rates (scaled by param_lr_scale, and the actor's by policy_lr_scale)
     and weight-decay mask: weight tensors (ndim >= 2) decay; biases, LayerNorm and knots
     (positions, not weights) do not."""
+
     def learning_rate(path, _):
         network = cfg.policy_lr_scale if path[0].key == "actor" else 1.0
         return cfg.learning_rate * network * param_lr_scale(path[-1].key, cfg)
@@ -450,12 +547,14 @@ def policy_output_metrics(at_policy: dict) -> dict:
     the squared norm of that gradient."""
     mean_part, std_part = (jnp.sum(at_policy[k] ** 2) for k in ("mean", "log_std"))
     dims = tuple(range(at_policy["log_std"].ndim - 1))
-    return {"std_push": -at_policy["log_std"].sum(dims),
-            "std_grad_share": std_part / (mean_part + std_part + 1e-30)}
+    return {
+        "std_push": -at_policy["log_std"].sum(dims),
+        "std_grad_share": std_part / (mean_part + std_part + 1e-30),
+    }
 
 
 def global_norm(tree: Any) -> jax.Array:
-    return jnp.sqrt(sum(jnp.sum(g ** 2) for g in jax.tree_util.tree_leaves(tree)))
+    return jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree_util.tree_leaves(tree)))
 
 
 def clip_by_global_norm(grads: Any, max_norm: float) -> tuple[Any, jax.Array]:
@@ -476,6 +575,7 @@ def clip_gradients(grads: dict, cfg: Config) -> tuple[dict, jax.Array]:
 
 
 # === Training loop ===========================================================================
+
 
 class RunnerState(NamedTuple):
     params: dict  # {"actor": ..., "critic": ...}
@@ -498,6 +598,7 @@ class Transition(NamedTuple):
 
 class Trainer(NamedTuple):
     """One seed's pure functions; common.train vmaps them over the seeds."""
+
     cfg: Config  # resolved: the per-task defaults filled in
     env: common.VecEnv
     hidden: int
@@ -520,17 +621,31 @@ def make_train(cfg: Config) -> Trainer:
     hidden = cfg.hidden or choose_hidden(env.obs_size, env.action_size, cfg)
     policy, value = network_sizes(env.obs_size, env.action_size, hidden, cfg)
     weights = sum(network_sizes(env.obs_size, env.action_size, hidden, cfg, knots=False))
-    sizes = {"policy_params": policy, "value_params": value, "knot_params": policy + value - weights}
+    sizes = {
+        "policy_params": policy,
+        "value_params": value,
+        "knot_params": policy + value - weights,
+    }
     updates_per_epoch = cfg.num_minibatches // cfg.accumulate
     minibatch_size = cfg.batch_size // cfg.num_minibatches
 
     def init(key: jax.Array) -> RunnerState:
         key, actor_key, critic_key, env_key = jax.random.split(key, 4)
-        params = {"actor": init_network(actor_key, env.obs_size, 2 * env.action_size, hidden, cfg),
-                  "critic": init_network(critic_key, env.obs_size, 1, hidden, cfg)}
+        params = {
+            "actor": init_network(actor_key, env.obs_size, 2 * env.action_size, hidden, cfg),
+            "critic": init_network(critic_key, env.obs_size, 1, hidden, cfg),
+        }
         env_state, obs = env.reset(env_key, stagger=True)
-        return RunnerState(params, adamw_init(params), common.init_obs_stats(env.obs_size),
-                           common.init_obs_stats(1), jnp.zeros(cfg.num_envs), env_state, obs, key)
+        return RunnerState(
+            params,
+            adamw_init(params),
+            common.init_obs_stats(env.obs_size),
+            common.init_obs_stats(1),
+            jnp.zeros(cfg.num_envs),
+            env_state,
+            obs,
+            key,
+        )
 
     def env_step(runner: RunnerState, key: jax.Array):
         obs = common.normalize_obs(runner.obs_stats, runner.obs)
@@ -539,8 +654,13 @@ def make_train(cfg: Config) -> Trainer:
         shift = rpo_noise(noise_key, mean.shape, cfg.zeta) if cfg.perturb == "rollout" else 0.0
         action = mean + shift + std * jax.random.normal(sample_key, mean.shape)
         env_state, out = env.step(runner.env_state, to_action(action, cfg))
-        transition = Transition(runner.obs, action, gaussian_log_prob(action, mean, std),
-                                value_fn(runner.params["critic"], obs, cfg), out)
+        transition = Transition(
+            runner.obs,
+            action,
+            gaussian_log_prob(action, mean, std),
+            value_fn(runner.params["critic"], obs, cfg),
+            out,
+        )
         return runner._replace(env_state=env_state, obs=out.obs), transition
 
     def minibatch_update(carry, minibatches):
@@ -551,16 +671,20 @@ def make_train(cfg: Config) -> Trainer:
             # The accumulated minibatches side by side (vmap) and one backward pass: the same
             # gradient as summing them one after another, in one wide GPU pass instead of a loop.
             losses, metrics = jax.vmap(lambda b, k, p: rpo_loss(params, b, k, cfg, p))(
-                batches, keys, probe)
+                batches, keys, probe
+            )
             return losses.mean(), metrics
 
         zeros = jnp.zeros(batches.action.shape)
         (grads, at_policy), metrics = jax.grad(accumulated_loss, argnums=(0, 1), has_aux=True)(
-            params, {"mean": zeros, "log_std": zeros})
+            params, {"mean": zeros, "log_std": zeros}
+        )
         metrics = jax.tree_util.tree_map(lambda x: x.mean(0), metrics)  # over the accumulated
-        metrics.update(policy_output_metrics(at_policy),
-                       grad_norm_policy=global_norm(grads["actor"]),
-                       grad_norm_value=global_norm(grads["critic"]))
+        metrics.update(
+            policy_output_metrics(at_policy),
+            grad_norm_policy=global_norm(grads["actor"]),
+            grad_norm_value=global_norm(grads["critic"]),
+        )
         grads, metrics["grad_norm"] = clip_gradients(grads, cfg)
         learning_rates, decay_mask = param_groups(params, cfg)
         params, opt_state = adamw_update(grads, opt_state, params, learning_rates, decay_mask, cfg)
@@ -572,12 +696,15 @@ def make_train(cfg: Config) -> Trainer:
         perm = jax.random.permutation(perm_key, cfg.batch_size)
         shape = (updates_per_epoch, cfg.accumulate, minibatch_size)
         shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape(shape + x.shape[1:]), batch)
-        keys = jax.random.split(loss_key, updates_per_epoch * cfg.accumulate).reshape(shape[:2] + (-1,))
+        keys = jax.random.split(loss_key, updates_per_epoch * cfg.accumulate).reshape(
+            shape[:2] + (-1,)
+        )
         updated, metrics = jax.lax.scan(minibatch_update, (params, opt_state), (shuffled, keys))
         metrics["epochs_run"] = cfg.update_epochs * (1.0 - stopped)  # learn's mean: the count
         if cfg.target_kl > 0:  # CleanRL's early stop: the epochs after one that ends above it skip
-            updated = jax.tree_util.tree_map(lambda old, new: jnp.where(stopped, old, new),
-                                             (params, opt_state), updated)
+            updated = jax.tree_util.tree_map(
+                lambda old, new: jnp.where(stopped, old, new), (params, opt_state), updated
+            )
             stopped = stopped | (metrics["approx_kl"][-1] > cfg.target_kl)
         return (batch, *updated, stopped), metrics
 
@@ -585,8 +712,9 @@ def make_train(cfg: Config) -> Trainer:
         """Roll out unroll_length steps of every env; GAE turns them into one flat batch."""
         key, rollout_key = jax.random.split(runner.key)
         runner = runner._replace(env_state=env.refill(runner.env_state))
-        runner, traj = jax.lax.scan(env_step, runner,
-                                    jax.random.split(rollout_key, cfg.unroll_length))
+        runner, traj = jax.lax.scan(
+            env_step, runner, jax.random.split(rollout_key, cfg.unroll_length)
+        )
         out, done = traj.out, traj.out.terminated | traj.out.truncated
         stats = runner.obs_stats  # the rollout's statistics, so logp_old stays exact
         obs = common.normalize_obs(stats, traj.obs)
@@ -595,16 +723,21 @@ def make_train(cfg: Config) -> Trainer:
         rewards = out.reward * cfg.reward_scale
         if cfg.normalize_rewards:
             reward_stats, discounted, rewards = common.scale_rewards(
-                runner.reward_stats, runner.discounted_return, rewards, done, cfg.gamma)
+                runner.reward_stats, runner.discounted_return, rewards, done, cfg.gamma
+            )
             runner = runner._replace(reward_stats=reward_stats, discounted_return=discounted)
-        advantages, returns = gae_advantages(rewards, traj.value, next_values,
-                                             out.terminated, done, cfg.gamma, cfg.gae_lambda)
+        advantages, returns = gae_advantages(
+            rewards, traj.value, next_values, out.terminated, done, cfg.gamma, cfg.gae_lambda
+        )
         batch = Batch(obs, traj.action, traj.logp, traj.value, advantages, returns)
         batch = jax.tree_util.tree_map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
         finished = out.episode_length > 0
         explained = 1 - jnp.var(returns - traj.value) / (jnp.var(returns) + 1e-8)
-        metrics = {"explained_variance": explained, "episodes": finished.sum(),
-                   "episode_return_sum": jnp.where(finished, out.episode_return, 0.0).sum()}
+        metrics = {
+            "explained_variance": explained,
+            "episodes": finished.sum(),
+            "episode_return_sum": jnp.where(finished, out.episode_return, 0.0).sum(),
+        }
         runner = runner._replace(key=key, obs_stats=common.update_obs_stats(stats, traj.obs))
         return runner, batch, metrics
 
@@ -616,8 +749,10 @@ def make_train(cfg: Config) -> Trainer:
     def learn(params: dict, opt_state: AdamState, batch: Batch, key: jax.Array):
         """update_epochs passes of minibatch AdamW steps over one collected batch."""
         (_, params, opt_state, _), metrics = jax.lax.scan(
-            update_epoch, (batch, params, opt_state, jnp.array(False)),
-            jax.random.split(key, cfg.update_epochs))
+            update_epoch,
+            (batch, params, opt_state, jnp.array(False)),
+            jax.random.split(key, cfg.update_epochs),
+        )
         epochs_run = metrics.pop("epochs_run").mean()
         kl_last = batch_kl(params["actor"], batch)
         # After one pass: measured on the minibatch the second pass starts with, before its step
@@ -639,8 +774,11 @@ def make_train(cfg: Config) -> Trainer:
         episodes = metrics.pop("episodes").sum()
         returns = metrics.pop("episode_return_sum").sum()
         metrics = jax.tree_util.tree_map(lambda x: x.mean(0), metrics)  # over the iterations
-        return runner, {**metrics, "train_episodes": episodes,
-                        "train_episode_return": returns / jnp.maximum(episodes, 1)}
+        return runner, {
+            **metrics,
+            "train_episodes": episodes,
+            "train_episode_return": returns / jnp.maximum(episodes, 1),
+        }
 
     def deterministic_policy(policy, obs, _key):
         actor, stats = policy
@@ -652,11 +790,13 @@ def make_train(cfg: Config) -> Trainer:
     def evaluate(runner: RunnerState, key: jax.Array) -> dict:
         return evaluate_policy((runner.params["actor"], runner.obs_stats), key)
 
-    return Trainer(cfg, env, hidden, model_name(cfg), sizes, init, collect, learn, train_chunk,
-                   evaluate)
+    return Trainer(
+        cfg, env, hidden, model_name(cfg), sizes, init, collect, learn, train_chunk, evaluate
+    )
 
 
 # === Command line: common.run_main (flags, start or resume, the eval/checkpoint/log loop) ====
+
 
 def main(argv: list[str] | None = None) -> int:
     return common.run_main(Config, make_train, __doc__.split("\n\n")[0], PRESETS, argv)

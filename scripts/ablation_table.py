@@ -22,10 +22,18 @@ import analyze  # noqa: E402
 import common  # noqa: E402
 
 TASKS = ("PointMass", "CartpoleSwingup", "WalkerWalk")
-MODELS = {"mlp": "MLP", "trukan-fixed": "TruKAN-Fixed", "trukan-learnable": "TruKAN-Learnable",
-          "kan": "KAN", "sinekan": "SineKAN"}
-REFERENCE = {"paper": ROOT / "results/cpu", "brax": ROOT / "results/cpu-brax",
-             "tuned": ROOT / "results/cpu-tuned"}
+MODELS = {
+    "mlp": "MLP",
+    "trukan-fixed": "TruKAN-Fixed",
+    "trukan-learnable": "TruKAN-Learnable",
+    "kan": "KAN",
+    "sinekan": "SineKAN",
+}
+REFERENCE = {
+    "paper": ROOT / "results/cpu",
+    "brax": ROOT / "results/cpu-brax",
+    "tuned": ROOT / "results/cpu-tuned",
+}
 
 
 def seed_curves_of(run_dirs: list[str]) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -29,9 +29,16 @@ import rpo_trukan  # noqa: E402
 
 FAN_OUT = ["--amplitude-init", "fan-out"]  # the SineKAN code's amplitudes
 TRUKAN_REFERENCE = ["--coef-init", "reference", "--head-scale", "1"]  # tuned-reference-init
-MODELS = ((rpo_sinekan, ["--head-scale", "1", *FAN_OUT]), (rpo_sinekan, FAN_OUT),
-          (rpo_sinekan, []), (rpo_sinekan, ["--freq-init", "g"]), (rpo_kan, []),
-          (rpo_trukan, TRUKAN_REFERENCE), (rpo_trukan, []), (rpo_mlp, []))
+MODELS = (
+    (rpo_sinekan, ["--head-scale", "1", *FAN_OUT]),
+    (rpo_sinekan, FAN_OUT),
+    (rpo_sinekan, []),
+    (rpo_sinekan, ["--freq-init", "g"]),
+    (rpo_kan, []),
+    (rpo_trukan, TRUKAN_REFERENCE),
+    (rpo_trukan, []),
+    (rpo_mlp, []),
+)
 
 
 def last_hidden(module, actor: dict, x: jax.Array, cfg) -> jax.Array:
@@ -47,8 +54,19 @@ def last_hidden(module, actor: dict, x: jax.Array, cfg) -> jax.Array:
 
 
 def describe(module, flags: list[str], task: str) -> str:
-    argv = ["--task", task, "--preset", "tuned", "--num-seeds", "3", "--num-envs", "64",
-            "--num-eval-envs", "2", *flags]
+    argv = [
+        "--task",
+        task,
+        "--preset",
+        "tuned",
+        "--num-seeds",
+        "3",
+        "--num-envs",
+        "64",
+        "--num-eval-envs",
+        "2",
+        *flags,
+    ]
     cfg = common.parse_args(module.Config, argv, "", module.PRESETS)[0]
     trainer = module.make_train(cfg)
     runner = jax.device_get(common.init_runners(trainer))
@@ -63,18 +81,26 @@ def describe(module, flags: list[str], task: str) -> str:
         mean_spread.append(mean.std(0).mean())
         hidden_spread.append(float(last_hidden(module, actor, x, trainer.cfg).std(0).mean()))
     init = {rpo_sinekan: "amplitude_init", rpo_trukan: "coef_init"}.get(module)
-    head = (f", --head-scale {trainer.cfg.head_scale:g} --{init.replace('_', '-')} "
-            f"{getattr(trainer.cfg, init)}" if init else "")
+    head = (
+        f", --head-scale {trainer.cfg.head_scale:g} --{init.replace('_', '-')} "
+        f"{getattr(trainer.cfg, init)}"
+        if init
+        else ""
+    )
     if module is rpo_sinekan and trainer.cfg.freq_init != "reference":
         head += f" --freq-init {trainer.cfg.freq_init}"
     first = "; ".join(" ".join(f"{a:+.2f}" for a in m) for m in means)
-    return (f"| {task} | {trainer.model}{head} | {first} | {np.mean(mean_spread):.4f} | "
-            f"{np.mean(hidden_spread):.5f} |")
+    return (
+        f"| {task} | {trainer.model}{head} | {first} | {np.mean(mean_spread):.4f} | "
+        f"{np.mean(hidden_spread):.5f} |"
+    )
 
 
 def main(tasks: list[str]) -> int:
-    print("| task | model | first mean action, seeds 0; 1; 2 | its spread over the obs | "
-          "last hidden layer's spread |\n| --- | --- | --- | --- | --- |")
+    print(
+        "| task | model | first mean action, seeds 0; 1; 2 | its spread over the obs | "
+        "last hidden layer's spread |\n| --- | --- | --- | --- | --- |"
+    )
     for task in tasks:
         for module, flags in MODELS:
             print(describe(module, flags, task), flush=True)

@@ -33,18 +33,29 @@ import rpo_mlp  # noqa: E402
 import rpo_sinekan  # noqa: E402
 import rpo_trukan  # noqa: E402
 
-MODELS = ((rpo_mlp, []), (rpo_trukan, []), (rpo_kan, []), (rpo_sinekan, []),
-          (rpo_sinekan, ["--freq-init", "reference"]), (rpo_sinekan, ["--freq-init", "g"]),
-          (rpo_sinekan, ["--freq-init", "reference", "--amplitude-init", "fan-out"]),
-          (rpo_sinekan, ["--freq-init", "reference", "--layer-norm"]))
+MODELS = (
+    (rpo_mlp, []),
+    (rpo_trukan, []),
+    (rpo_kan, []),
+    (rpo_sinekan, []),
+    (rpo_sinekan, ["--freq-init", "reference"]),
+    (rpo_sinekan, ["--freq-init", "g"]),
+    (rpo_sinekan, ["--freq-init", "reference", "--amplitude-init", "fan-out"]),
+    (rpo_sinekan, ["--freq-init", "reference", "--layer-norm"]),
+)
 REPORT_AT = (0, 100, 250, 500, 1000)
 
 
 def feedback_obs(key: jax.Array, n: int) -> jax.Array:
     """n normalised PointMass observations: positions (2) U(-2, 2), velocities (2) N(0, 1)."""
     position_key, velocity_key = jax.random.split(key)
-    return jnp.concatenate([jax.random.uniform(position_key, (n, 2), minval=-2.0, maxval=2.0),
-                            jax.random.normal(velocity_key, (n, 2))], axis=1)
+    return jnp.concatenate(
+        [
+            jax.random.uniform(position_key, (n, 2), minval=-2.0, maxval=2.0),
+            jax.random.normal(velocity_key, (n, 2)),
+        ],
+        axis=1,
+    )
 
 
 def feedback_action(obs: jax.Array) -> jax.Array:
@@ -68,7 +79,11 @@ def fit_row(module, flags: list[str]) -> str:
         grads = jax.grad(error)(params, feedback_obs(key, 256))
         return module.adamw_update(grads, state, params, learning_rates, decay_mask, cfg)
 
-    held_out, state, errors = feedback_obs(jax.random.PRNGKey(99), 4096), module.adamw_init(actor), []
+    held_out, state, errors = (
+        feedback_obs(jax.random.PRNGKey(99), 4096),
+        module.adamw_init(actor),
+        [],
+    )
     for i in range(REPORT_AT[-1] + 1):
         if i in REPORT_AT:
             errors.append(f"{float(error(actor, held_out)):.4f}")
@@ -78,8 +93,12 @@ def fit_row(module, flags: list[str]) -> str:
 
 
 def fit() -> None:
-    print("| actor at `--preset tuned` | hidden | " + " | ".join(f"{n} steps" for n in REPORT_AT)
-          + " |\n|" + " --- |" * (len(REPORT_AT) + 2))
+    print(
+        "| actor at `--preset tuned` | hidden | "
+        + " | ".join(f"{n} steps" for n in REPORT_AT)
+        + " |\n|"
+        + " --- |" * (len(REPORT_AT) + 2)
+    )
     for module, flags in MODELS:
         print(fit_row(module, flags), flush=True)
 
@@ -101,8 +120,7 @@ def starts_rows(run_dir: str, num_starts: int = 256) -> list[str]:
             return (inner, total + reward), None
 
         start = jnp.linalg.norm(inner.data.qpos[:, :2], axis=1)
-        (_, total), _ = jax.lax.scan(step, (inner, jnp.zeros(num_starts)), None,
-                                     env.episode_length)
+        (_, total), _ = jax.lax.scan(step, (inner, jnp.zeros(num_starts)), None, env.episode_length)
         return start, total
 
     def mean_of(x):
@@ -110,17 +128,25 @@ def starts_rows(run_dir: str, num_starts: int = 256) -> list[str]:
 
     rows = []
     for seed in range(cfg.num_seeds):
-        start, total = jax.device_get(episodes(common.seed_slice(runner.params, seed)["actor"],
-                                               common.seed_slice(runner.obs_stats, seed)))
+        start, total = jax.device_get(
+            episodes(
+                common.seed_slice(runner.params, seed)["actor"],
+                common.seed_slice(runner.obs_stats, seed),
+            )
+        )
         reached = total > 100
-        rows.append(f"| {trainer.model}, {run_dir} | {cfg.seed + seed} | {total.mean():.1f} | "
-                    f"{reached.mean():.2f} | {mean_of(start[reached])} | {mean_of(start[~reached])} |")
+        rows.append(
+            f"| {trainer.model}, {run_dir} | {cfg.seed + seed} | {total.mean():.1f} | "
+            f"{reached.mean():.2f} | {mean_of(start[reached])} | {mean_of(start[~reached])} |"
+        )
     return rows
 
 
 def starts(run_dirs: list[str]) -> None:
-    print("| run | seed | mean return | starts above 100 | their start distance | the others' |\n"
-          "| --- | --- | --- | --- | --- | --- |")
+    print(
+        "| run | seed | mean return | starts above 100 | their start distance | the others' |\n"
+        "| --- | --- | --- | --- | --- | --- |"
+    )
     for run_dir in run_dirs:
         print("\n".join(starts_rows(run_dir)), flush=True)
 

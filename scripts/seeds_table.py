@@ -24,71 +24,113 @@ SEEDS = ROOT / "results/pointmass-seeds"
 # SineKAN's rows but `--preset tuned` ran before tuned set its --freq-init low, with the SineKAN
 # code's frequencies (`--freq-init reference`).
 ROWS = {
-    "Brax PPO": ([f"results/cpu/brax_ppo-PointMass-s{s}" for s in range(3)],
-                 [f"{SEEDS}/brax_ppo-s{s}" for s in (3, 4, 5)]),
+    "Brax PPO": (
+        [f"results/cpu/brax_ppo-PointMass-s{s}" for s in range(3)],
+        [f"{SEEDS}/brax_ppo-s{s}" for s in (3, 4, 5)],
+    ),
     "MLP, `--preset brax --widths hidden` (SiLU)": (
-        ["results/ablation/brax+our-widths/mlp-PointMass"], [f"{SEEDS}/mlp-brax-s3"]),
+        ["results/ablation/brax+our-widths/mlp-PointMass"],
+        [f"{SEEDS}/mlp-brax-s3"],
+    ),
     "MLP, `--preset tuned --tanh-mean` (SiLU, our widths)": (
-        ["results/ablation/tuned+tanh-mean/mlp-PointMass"], None),
+        ["results/ablation/tuned+tanh-mean/mlp-PointMass"],
+        None,
+    ),
     "MLP, `--preset brax --activation tanh` (CleanRL's)": (
-        ["results/ablation/brax+cleanrl-tanh/mlp-PointMass"], [f"{SEEDS}/mlp-brax+cleanrl-tanh-s3"]),
+        ["results/ablation/brax+cleanrl-tanh/mlp-PointMass"],
+        [f"{SEEDS}/mlp-brax+cleanrl-tanh-s3"],
+    ),
     "MLP, tanh, `--unroll-length 480 --num-minibatches 32`": (
-        [f"{SEEDS}/mlp-brax+batch30720-s0"], [f"{SEEDS}/mlp-brax+batch30720-s3"]),
+        [f"{SEEDS}/mlp-brax+batch30720-s0"],
+        [f"{SEEDS}/mlp-brax+batch30720-s3"],
+    ),
     "MLP, tanh, `--max-std 1.38`": ([f"{SEEDS}/mlp-brax+maxstd1.38-s0"], None),
     "MLP, tanh, `--ent-coef 0.003`": (None, [f"{SEEDS}/mlp-brax+ent0.003-s3"]),
     "MLP, tanh, `--ent-coef 0.001`": (None, [f"{SEEDS}/mlp-brax+ent0.001-s3"]),
     "MLP, `--preset brax --ent-coef 0.002` (= `tuned-ent`)": (
-        ["results/ablation/brax-ent/mlp-PointMass"], [f"{SEEDS}/mlp-brax+ent0.002-s3"]),
-    "TruKAN-Fixed, `--preset tuned`": (["results/cpu-tuned/trukan-fixed-PointMass"],
-                                       [f"{SEEDS}/trukan-fixed-tuned+tanh-mean-s3"]),
+        ["results/ablation/brax-ent/mlp-PointMass"],
+        [f"{SEEDS}/mlp-brax+ent0.002-s3"],
+    ),
+    "TruKAN-Fixed, `--preset tuned`": (
+        ["results/cpu-tuned/trukan-fixed-PointMass"],
+        [f"{SEEDS}/trukan-fixed-tuned+tanh-mean-s3"],
+    ),
     "TruKAN-Fixed, `--preset tuned --no-tanh-mean`": (
         ["results/ablation/tuned-tanh-mean/trukan-fixed-PointMass"],
-        [f"{SEEDS}/trukan-fixed-tuned-s3"]),
+        [f"{SEEDS}/trukan-fixed-tuned-s3"],
+    ),
     "TruKAN-Fixed, `--preset tuned --learning-rate 3e-4`": (
         ["results/ablation/tuned+lr3e-4/trukan-fixed-PointMass"],
-        [f"{SEEDS}/trukan-fixed-tuned+lr3e-4-s3"]),
+        [f"{SEEDS}/trukan-fixed-tuned+lr3e-4-s3"],
+    ),
     "TruKAN-Fixed, reference init": (
         ["results/ablation/tuned-reference-init/trukan-fixed-PointMass"],
-        [f"{SEEDS}/trukan-fixed-tuned-reference-init-s3"]),
+        [f"{SEEDS}/trukan-fixed-tuned-reference-init-s3"],
+    ),
     "TruKAN-Fixed, reference init, `--ent-coef 0.002`": (
         ["results/ablation/tuned-ent/trukan-fixed-PointMass"],
-        [f"{SEEDS}/trukan-fixed-tuned-ent-s3"]),
+        [f"{SEEDS}/trukan-fixed-tuned-ent-s3"],
+    ),
     "TruKAN-Fixed, reference init, `--target-kl 0.05`": (
         ["results/ablation/tuned+kl/trukan-fixed-PointMass"],
-        [f"{SEEDS}/trukan-fixed-tuned+kl-s3"]),
-    "TruKAN-Learnable, `--preset tuned`": (["results/cpu-tuned/trukan-learnable-PointMass"],
-                                           [f"{SEEDS}/trukan-learnable-tuned+tanh-mean-s3"]),
+        [f"{SEEDS}/trukan-fixed-tuned+kl-s3"],
+    ),
+    "TruKAN-Learnable, `--preset tuned`": (
+        ["results/cpu-tuned/trukan-learnable-PointMass"],
+        [f"{SEEDS}/trukan-learnable-tuned+tanh-mean-s3"],
+    ),
     "TruKAN-Learnable, `--preset tuned --no-tanh-mean`": (
         ["results/ablation/tuned-tanh-mean/trukan-learnable-PointMass"],
-        [f"{SEEDS}/trukan-learnable-tuned-s3"]),
+        [f"{SEEDS}/trukan-learnable-tuned-s3"],
+    ),
     "TruKAN-Learnable, `--preset tuned --learning-rate 3e-4`": (
         ["results/ablation/tuned+lr3e-4/trukan-learnable-PointMass"],
-        [f"{SEEDS}/trukan-learnable-tuned+lr3e-4-s3"]),
+        [f"{SEEDS}/trukan-learnable-tuned+lr3e-4-s3"],
+    ),
     "TruKAN-Learnable, reference init": (
         ["results/ablation/tuned-reference-init/trukan-learnable-PointMass"],
-        [f"{SEEDS}/trukan-learnable-tuned-reference-init-s3"]),
+        [f"{SEEDS}/trukan-learnable-tuned-reference-init-s3"],
+    ),
     "TruKAN-Learnable, reference init, `--ent-coef 0.002`": (
         ["results/ablation/tuned-ent/trukan-learnable-PointMass"],
-        [f"{SEEDS}/trukan-learnable-tuned-ent-s3"]),
+        [f"{SEEDS}/trukan-learnable-tuned-ent-s3"],
+    ),
     "TruKAN-Learnable, reference init, `--target-kl 0.05`": (
         ["results/ablation/tuned+kl/trukan-learnable-PointMass"],
-        [f"{SEEDS}/trukan-learnable-tuned+kl-s3"]),
-    "KAN, `--preset tuned`": (["results/cpu-tuned/kan-PointMass"],
-                              [f"{SEEDS}/kan-tuned+tanh-mean-s3"]),
+        [f"{SEEDS}/trukan-learnable-tuned+kl-s3"],
+    ),
+    "KAN, `--preset tuned`": (
+        ["results/cpu-tuned/kan-PointMass"],
+        [f"{SEEDS}/kan-tuned+tanh-mean-s3"],
+    ),
     "KAN, `--preset tuned --no-tanh-mean`": (
-        ["results/ablation/tuned-tanh-mean/kan-PointMass"], [f"{SEEDS}/kan-tuned-s3"]),
-    "KAN, `--preset tuned --ent-coef 0.002`": (["results/ablation/tuned-ent/kan-PointMass"],
-                                               [f"{SEEDS}/kan-tuned-ent-s3"]),
-    "SineKAN, `--preset tuned`": (["results/cpu-tuned/sinekan-PointMass"],
-                                  [f"{SEEDS}/sinekan-tuned+freq-low-s3"]),
+        ["results/ablation/tuned-tanh-mean/kan-PointMass"],
+        [f"{SEEDS}/kan-tuned-s3"],
+    ),
+    "KAN, `--preset tuned --ent-coef 0.002`": (
+        ["results/ablation/tuned-ent/kan-PointMass"],
+        [f"{SEEDS}/kan-tuned-ent-s3"],
+    ),
+    "SineKAN, `--preset tuned`": (
+        ["results/cpu-tuned/sinekan-PointMass"],
+        [f"{SEEDS}/sinekan-tuned+freq-low-s3"],
+    ),
     "SineKAN, `--preset tuned --freq-init reference`": (
-        ["results/ablation/tuned-freq-low/sinekan-PointMass"], [f"{SEEDS}/sinekan-tuned+tanh-mean-s3"]),
+        ["results/ablation/tuned-freq-low/sinekan-PointMass"],
+        [f"{SEEDS}/sinekan-tuned+tanh-mean-s3"],
+    ),
     "SineKAN, `--preset tuned --no-tanh-mean`": (
-        ["results/ablation/tuned-tanh-mean/sinekan-PointMass"], [f"{SEEDS}/sinekan-tuned-s3"]),
+        ["results/ablation/tuned-tanh-mean/sinekan-PointMass"],
+        [f"{SEEDS}/sinekan-tuned-s3"],
+    ),
     "SineKAN, `--preset tuned --learning-rate 3e-4`": (
-        ["results/ablation/tuned+lr3e-4/sinekan-PointMass"], None),
+        ["results/ablation/tuned+lr3e-4/sinekan-PointMass"],
+        None,
+    ),
     "SineKAN, `--preset tuned --amplitude-init fan-out`": (
-        ["results/ablation/tuned-fan-out/sinekan-PointMass"], [f"{SEEDS}/sinekan-tuned-fan-out-s3"]),
+        ["results/ablation/tuned-fan-out/sinekan-PointMass"],
+        [f"{SEEDS}/sinekan-tuned-fan-out-s3"],
+    ),
 }
 
 

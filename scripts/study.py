@@ -25,11 +25,17 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 TOTAL_STEPS = 307_200
-GRID_SIZE = (f"--num-seeds 3 --num-envs 64 --num-eval-envs 16 --total-steps {TOTAL_STEPS} "
-             "--eval-every 61440")
+GRID_SIZE = (
+    f"--num-seeds 3 --num-envs 64 --num-eval-envs 16 --total-steps {TOTAL_STEPS} --eval-every 61440"
+)
 TASKS = ("PointMass", "CartpoleSwingup", "WalkerWalk")
-MODELS = {"trukan-fixed": "rpo_trukan.py", "trukan-learnable": "rpo_trukan.py --learnable-knots",
-          "kan": "rpo_kan.py", "sinekan": "rpo_sinekan.py", "mlp": "rpo_mlp.py"}
+MODELS = {
+    "trukan-fixed": "rpo_trukan.py",
+    "trukan-learnable": "rpo_trukan.py --learnable-knots",
+    "kan": "rpo_kan.py",
+    "sinekan": "rpo_sinekan.py",
+    "mlp": "rpo_mlp.py",
+}
 
 # Each study: {setting: flags}, every setting one change from its first (the reference).
 STUDIES = {
@@ -40,22 +46,31 @@ STUDIES = {
         "tuned+kl0.05": "--preset tuned --target-kl 0.05",
         # 4x the data per batch, 4 passes over it: each sample fitted 4 times, not 16, in
         # minibatches of the same 960 samples (so 4x fewer AdamW steps per env step)
-        "tuned+batch4x": "--preset tuned --unroll-length 120 --update-epochs 4 "
-                         "--num-minibatches 8",
+        "tuned+batch4x": "--preset tuned --unroll-length 120 --update-epochs 4 --num-minibatches 8",
         "tuned+clip-each0.5": "--preset tuned --max-grad-norm 0.5 --clip-grads per-network",
         "tuned+policy-lr0.3": "--preset tuned --policy-lr-scale 0.3",
     },
 }
 
 
-def cell_command(results: Path, study: str, setting: str, model: str, task: str,
-                 first_seed: int) -> tuple[Path, list[str]]:
+def cell_command(
+    results: Path, study: str, setting: str, model: str, task: str, first_seed: int
+) -> tuple[Path, list[str]]:
     """(the cell's directory, the command that trains it from scratch)."""
     name = f"{model}-{task}" + (f"-s{first_seed}" if first_seed else "")
     run_dir = results / study / setting / name
-    command = [sys.executable, *shlex.split(MODELS[model]), "--task", task,
-               *shlex.split(GRID_SIZE), "--seed", str(first_seed),
-               *shlex.split(STUDIES[study][setting]), "--run-dir", str(run_dir)]
+    command = [
+        sys.executable,
+        *shlex.split(MODELS[model]),
+        "--task",
+        task,
+        *shlex.split(GRID_SIZE),
+        "--seed",
+        str(first_seed),
+        *shlex.split(STUDIES[study][setting]),
+        "--run-dir",
+        str(run_dir),
+    ]
     return run_dir, command
 
 
@@ -75,10 +90,14 @@ def train_cell(run_dir: Path, command: list[str]) -> int:
         for path in run_dir.iterdir():
             path.unlink()
     label = "/".join(run_dir.parts[-3:])
-    env = {**os.environ, "PYTHONUNBUFFERED": "1",
-           "JAX_COMPILATION_CACHE_DIR": str(ROOT / ".jax_cache")}
-    with subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                          stderr=subprocess.STDOUT, text=True) as process:
+    env = {
+        **os.environ,
+        "PYTHONUNBUFFERED": "1",
+        "JAX_COMPILATION_CACHE_DIR": str(ROOT / ".jax_cache"),
+    }
+    with subprocess.Popen(
+        command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    ) as process:
         for line in process.stdout:
             print(f"{label}: {line}", end="", flush=True)
     return process.returncode
@@ -88,24 +107,34 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     parser.add_argument("study", choices=sorted(STUDIES))
     parser.add_argument("settings", nargs="*", help="default: every setting of the study")
-    parser.add_argument("--models", nargs="+", default=["trukan-fixed", "mlp"],
-                        choices=sorted(MODELS))
+    parser.add_argument(
+        "--models", nargs="+", default=["trukan-fixed", "mlp"], choices=sorted(MODELS)
+    )
     parser.add_argument("--tasks", nargs="+", default=list(TASKS))
-    parser.add_argument("--first-seed", type=int, default=0,
-                        help="seeds first-seed .. first-seed + 2 (cells named -sN when N > 0)")
+    parser.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="seeds first-seed .. first-seed + 2 (cells named -sN when N > 0)",
+    )
     parser.add_argument("--jobs", type=int, default=1, help="cells trained side by side")
-    parser.add_argument("--results", type=Path, default=ROOT / "results",
-                        help="where the study's directory goes")
+    parser.add_argument(
+        "--results", type=Path, default=ROOT / "results", help="where the study's directory goes"
+    )
     parser.add_argument("--dry-run", action="store_true", help="print the commands, train nothing")
     args = parser.parse_intermixed_args(argv)  # settings may follow the options
     unknown = [s for s in args.settings if s not in STUDIES[args.study]]
     if unknown:
-        parser.error(f"unknown setting(s) {', '.join(unknown)} of {args.study}: "
-                     f"{', '.join(STUDIES[args.study])}")
-    cells = [cell_command(args.results.resolve(), args.study, setting, model, task,
-                          args.first_seed)
-             for setting in args.settings or STUDIES[args.study]
-             for task in args.tasks for model in args.models]
+        parser.error(
+            f"unknown setting(s) {', '.join(unknown)} of {args.study}: "
+            f"{', '.join(STUDIES[args.study])}"
+        )
+    cells = [
+        cell_command(args.results.resolve(), args.study, setting, model, task, args.first_seed)
+        for setting in args.settings or STUDIES[args.study]
+        for task in args.tasks
+        for model in args.models
+    ]
     if args.dry_run:
         for _, command in cells:
             print(shlex.join(command[1:]))

@@ -33,10 +33,30 @@ import rpo_trukan  # noqa: E402
 
 # Small CartpoleSwingup runs from the command line (test_resilience, test_sharding): 8 chunks
 # of 4 iterations of 64 envs x 16 steps.
-SMALL = ["--task", "CartpoleSwingup", "--num-envs", "64", "--unroll-length", "16",
-         "--num-minibatches", "4", "--accumulate", "2", "--update-epochs", "1", "--hidden", "4",
-         "--num-eval-envs", "2", "--episode-length", "50", "--eval-every", "4096",
-         "--total-steps", str(8 * 4096)]
+SMALL = [
+    "--task",
+    "CartpoleSwingup",
+    "--num-envs",
+    "64",
+    "--unroll-length",
+    "16",
+    "--num-minibatches",
+    "4",
+    "--accumulate",
+    "2",
+    "--update-epochs",
+    "1",
+    "--hidden",
+    "4",
+    "--num-eval-envs",
+    "2",
+    "--episode-length",
+    "50",
+    "--eval-every",
+    "4096",
+    "--total-steps",
+    str(8 * 4096),
+]
 
 
 def free_port() -> int:
@@ -49,9 +69,17 @@ def free_port() -> int:
 
 # The smallest run that exercises the whole trainer: CartpoleBalance, 8 envs, two chunks of
 # one 64-step batch (4 minibatches, 2 AdamW steps) and three evaluations (steps 0, 64, 128).
-SMALL_RUN = dict(task="CartpoleBalance", num_envs=8, num_eval_envs=2, unroll_length=8,
-                 num_minibatches=4, accumulate=2, update_epochs=1, eval_every=64,
-                 total_steps=128)
+SMALL_RUN = dict(
+    task="CartpoleBalance",
+    num_envs=8,
+    num_eval_envs=2,
+    unroll_length=8,
+    num_minibatches=4,
+    accumulate=2,
+    update_epochs=1,
+    eval_every=64,
+    total_steps=128,
+)
 
 
 def train_small(module, run_dir, **flags):
@@ -91,8 +119,9 @@ def trukan_run(tmp_path_factory):
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(common, "plot_edges", draw_and_keep)
-        return train_small(rpo_trukan, run_dir, hidden=6, learnable_knots=True,
-                           learning_rate=1e-2, update_epochs=2)
+        return train_small(
+            rpo_trukan, run_dir, hidden=6, learnable_knots=True, learning_rate=1e-2, update_epochs=2
+        )
 
 
 @pytest.fixture(scope="session")
@@ -108,8 +137,16 @@ def cartpole():
 # their own; the longest units are handed out first (--no-loadscope-reorder keeps this order).
 # Measured on fresh clones (2 cores): 37m18s in one process (856416e), 13m43s on two workers
 # (d322c55).
-LONGEST_FIRST = ["test_sharding", "test_resilience", "test_trukan", "test_baselines",
-                 "test_common", "trukan_run", "test_edges", "test_bench"]
+LONGEST_FIRST = [
+    "test_sharding",
+    "test_resilience",
+    "test_trukan",
+    "test_baselines",
+    "test_common",
+    "trukan_run",
+    "test_edges",
+    "test_bench",
+]
 
 
 def xdist_group(item) -> str:

@@ -34,11 +34,17 @@ def test_bspline_basis_matches_scipy_inside_and_outside_the_grid():
     rng = np.random.default_rng(0)
     x = np.concatenate([rng.uniform(-1, 1, 200), rng.uniform(-3, 3, 200)])
     with jax.enable_x64(True):
-        ours = np.asarray(rpo_kan.bspline_basis(jnp.asarray(x[:, None]), jnp.asarray(knots), 3))[:, 0]
+        ours = np.asarray(rpo_kan.bspline_basis(jnp.asarray(x[:, None]), jnp.asarray(knots), 3))[
+            :, 0
+        ]
     chex.assert_shape(ours, (400, 8))
-    reference = np.stack([
-        np.nan_to_num(BSpline.basis_element(knots[j:j + 5], extrapolate=False)(x))
-        for j in range(8)], -1)
+    reference = np.stack(
+        [
+            np.nan_to_num(BSpline.basis_element(knots[j : j + 5], extrapolate=False)(x))
+            for j in range(8)
+        ],
+        -1,
+    )
     np.testing.assert_allclose(ours, reference, atol=1e-6)
     inside = np.abs(x) < 1
     design = BSpline.design_matrix(x[inside], knots, 3).toarray()
@@ -81,27 +87,38 @@ def test_sinekan_forward_matches_a_direct_numpy_evaluation():
     assert cfg.grid == 5  # the paper's grid for every model
     np.testing.assert_allclose(layer["freq"], np.arange(1, 6))
     x = np.random.default_rng(3).normal(size=(6, 4)).astype(np.float32)
-    scale = np.prod([rpo_sinekan.PHASE_A * n ** -rpo_sinekan.PHASE_K + rpo_sinekan.PHASE_C
-                     for n in range(1, 5)])
+    scale = np.prod(
+        [rpo_sinekan.PHASE_A * n**-rpo_sinekan.PHASE_K + rpo_sinekan.PHASE_C for n in range(1, 5)]
+    )
     phases = np.array([[(g / 6 + np.pi * i / 3) * scale for g in range(1, 6)] for i in range(4)])
     np.testing.assert_allclose(rpo_sinekan.sine_phases(4, 5), phases, rtol=1e-6)
-    expected = numpy_sinekan(x, np.asarray(layer["amplitude"]), np.asarray(layer["freq"]), phases,
-                             np.asarray(layer["bias"]))
-    np.testing.assert_allclose(rpo_sinekan.apply_layer(layer, jnp.asarray(x), cfg), expected,
-                               rtol=1e-4, atol=1e-5)
+    expected = numpy_sinekan(
+        x,
+        np.asarray(layer["amplitude"]),
+        np.asarray(layer["freq"]),
+        phases,
+        np.asarray(layer["bias"]),
+    )
+    np.testing.assert_allclose(
+        rpo_sinekan.apply_layer(layer, jnp.asarray(x), cfg), expected, rtol=1e-4, atol=1e-5
+    )
     later = rpo_sinekan.init_layer(jax.random.PRNGKey(2), 4, 3, cfg, first=False)
     np.testing.assert_allclose(later["freq"], np.arange(1, 6) / 6, rtol=1e-6)
     np.testing.assert_allclose(later["bias"], 1 / 3)
     g_everywhere = dataclasses.replace(cfg, freq_init="g")  # only the later frequencies change
     later_g = rpo_sinekan.init_layer(jax.random.PRNGKey(2), 4, 3, g_everywhere, first=False)
     np.testing.assert_allclose(later_g["freq"], np.arange(1, 6))
-    chex.assert_trees_all_close({k: v for k, v in later_g.items() if k != "freq"},
-                                {k: v for k, v in later.items() if k != "freq"})
+    chex.assert_trees_all_close(
+        {k: v for k, v in later_g.items() if k != "freq"},
+        {k: v for k, v in later.items() if k != "freq"},
+    )
     low = dataclasses.replace(cfg, freq_init="low")  # the later layers' g / (G+1) in the first too
     first_low = rpo_sinekan.init_layer(jax.random.PRNGKey(2), 4, 3, low, first=True)
     np.testing.assert_allclose(first_low["freq"], np.arange(1, 6) / 6, rtol=1e-6)
-    chex.assert_trees_all_close({k: v for k, v in first_low.items() if k != "freq"},
-                                {k: v for k, v in layer.items() if k != "freq"})
+    chex.assert_trees_all_close(
+        {k: v for k, v in first_low.items() if k != "freq"},
+        {k: v for k, v in layer.items() if k != "freq"},
+    )
     later_low = rpo_sinekan.init_layer(jax.random.PRNGKey(2), 4, 3, low, first=False)
     chex.assert_trees_all_close(later_low, later)
 
@@ -143,10 +160,14 @@ def test_sinekan_head_scale_scales_the_actors_output_layer_only():
     np.testing.assert_allclose(code["layer2"]["bias"], 1 / 4)  # the SineKAN code's init
     for name, leaf in small["layer2"].items():
         np.testing.assert_allclose(leaf, code["layer2"][name] * (0.01 if name != "freq" else 1))
-    chex.assert_trees_all_close({k: small[k] for k in ("layer0", "layer1")},
-                                {k: code[k] for k in ("layer0", "layer1")}, rtol=1e-6)
-    chex.assert_trees_all_close(*(rpo_sinekan.init_network(key, 4, 1, 85, cfg)
-                                  for cfg in (SINE_CFG, scaled)), rtol=1e-6)  # the critic's init
+    chex.assert_trees_all_close(
+        {k: small[k] for k in ("layer0", "layer1")},
+        {k: code[k] for k in ("layer0", "layer1")},
+        rtol=1e-6,
+    )
+    chex.assert_trees_all_close(
+        *(rpo_sinekan.init_network(key, 4, 1, 85, cfg) for cfg in (SINE_CFG, scaled)), rtol=1e-6
+    )  # the critic's init
     mean = rpo_sinekan.policy_mean_std(small, x, scaled)[0]
     assert float(jnp.abs(mean).max()) < 0.05  # near 0, as the MLP's first actions
     with pytest.raises(ValueError, match="head-scale"):
@@ -168,10 +189,14 @@ def test_sinekan_fan_in_amplitude_init_lets_the_hidden_layers_see_the_input():
 
     assert hidden_spread(code, SINE_CFG) < 1e-3 and 0.02 < hidden_spread(scaled, fan_in) < 0.2
     for i, (fan_in_i, fan_out_i) in enumerate([(4, 85), (85, 85), (85, 2)]):
-        np.testing.assert_allclose(scaled[f"layer{i}"]["amplitude"], code[f"layer{i}"][
-            "amplitude"] * fan_out_i / fan_in_i ** 0.5, rtol=1e-6)
-        chex.assert_trees_all_close(scaled[f"layer{i}"]["bias"], code[f"layer{i}"]["bias"],
-                                    rtol=1e-6)
+        np.testing.assert_allclose(
+            scaled[f"layer{i}"]["amplitude"],
+            code[f"layer{i}"]["amplitude"] * fan_out_i / fan_in_i**0.5,
+            rtol=1e-6,
+        )
+        chex.assert_trees_all_close(
+            scaled[f"layer{i}"]["bias"], code[f"layer{i}"]["bias"], rtol=1e-6
+        )
 
 
 def test_baselines_default_to_the_papers_grid_5_without_layer_norm():
@@ -187,19 +212,43 @@ def test_parameter_counts_fit_the_paper_budgets(module):
     assert 46_000 <= policy <= 54_000 and 35_000 <= value <= 41_000, (hidden, policy, value)
 
 
-CORE = ["network_sizes", "choose_hidden", "policy_mean_std", "value_fn", "gaussian_log_prob",
-        "to_action", "policy_entropy", "rpo_noise", "gae_advantages", "clipped_policy_loss",
-        "clipped_value_loss", "Batch", "rpo_loss", "AdamState", "adamw_init", "adamw_update",
-        "param_groups", "clip_by_global_norm", "clip_gradients", "global_norm", "approx_kl",
-        "policy_output_metrics", "RunnerState", "Transition", "Trainer",
-        "make_train", "main"]
+CORE = [
+    "network_sizes",
+    "choose_hidden",
+    "policy_mean_std",
+    "value_fn",
+    "gaussian_log_prob",
+    "to_action",
+    "policy_entropy",
+    "rpo_noise",
+    "gae_advantages",
+    "clipped_policy_loss",
+    "clipped_value_loss",
+    "Batch",
+    "rpo_loss",
+    "AdamState",
+    "adamw_init",
+    "adamw_update",
+    "param_groups",
+    "clip_by_global_norm",
+    "clip_gradients",
+    "global_norm",
+    "approx_kl",
+    "policy_output_metrics",
+    "RunnerState",
+    "Transition",
+    "Trainer",
+    "make_train",
+    "main",
+]
 
 
 @pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan, rpo_mlp])
 def test_rpo_core_source_is_identical_to_rpo_trukan(module):
     for name in CORE:
         assert inspect.getsource(getattr(module, name)) == inspect.getsource(
-            getattr(rpo_trukan, name)), name
+            getattr(rpo_trukan, name)
+        ), name
     assert module.TASK_DEFAULTS == rpo_trukan.TASK_DEFAULTS
     assert module.CORE_PRESETS == rpo_trukan.CORE_PRESETS  # the same core presets in every file
 
@@ -213,12 +262,29 @@ def test_every_rpo_file_stays_within_600_lines(module):
 
 
 def _shared_flags(module):
-    network_flags = {"order", "num_knots", "knot_low", "knot_high", "learnable_knots", "knots",
-                     "slow_lr_scale", "layer_norm", "norm", "grid", "grid_low",
-                     "grid_high", "activation", "widths", "head_scale", "amplitude_init",
-                     "coef_init", "freq_init"}
-    return {f.name: f.default for f in dataclasses.fields(module.Config)
-            if f.name not in network_flags}
+    network_flags = {
+        "order",
+        "num_knots",
+        "knot_low",
+        "knot_high",
+        "learnable_knots",
+        "knots",
+        "slow_lr_scale",
+        "layer_norm",
+        "norm",
+        "grid",
+        "grid_low",
+        "grid_high",
+        "activation",
+        "widths",
+        "head_scale",
+        "amplitude_init",
+        "coef_init",
+        "freq_init",
+    }
+    return {
+        f.name: f.default for f in dataclasses.fields(module.Config) if f.name not in network_flags
+    }
 
 
 @pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan, rpo_mlp])
@@ -227,8 +293,12 @@ def test_every_rpo_flag_and_default_matches_rpo_trukan(module):
     assert not hasattr(module.Config(), "learnable_knots")
 
 
-FIRST_WEIGHT = {rpo_trukan: "coef", rpo_kan: "spline_weight", rpo_sinekan: "amplitude",
-                rpo_mlp: "weight"}  # a trained weight of each network's first layer
+FIRST_WEIGHT = {
+    rpo_trukan: "coef",
+    rpo_kan: "spline_weight",
+    rpo_sinekan: "amplitude",
+    rpo_mlp: "weight",
+}  # a trained weight of each network's first layer
 
 
 @pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan, rpo_mlp])
@@ -255,8 +325,10 @@ def check_end_to_end(module, cfg, runner, run_dir, printed):
         assert {"policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction"} <= set(record)
     chex.assert_tree_all_finite(runner.params)
     initial = fresh_runners(module, cfg).params
-    assert not np.allclose(runner.params["actor"]["layer0"][FIRST_WEIGHT[module]],
-                           initial["actor"]["layer0"][FIRST_WEIGHT[module]])
+    assert not np.allclose(
+        runner.params["actor"]["layer0"][FIRST_WEIGHT[module]],
+        initial["actor"]["layer0"][FIRST_WEIGHT[module]],
+    )
     assert (run_dir / "checkpoint.npz").stat().st_size > 0
     assert (run_dir / "learning_curve.png").stat().st_size > 0
     # every KAN run draws its edge functions; an MLP has none
@@ -268,8 +340,9 @@ def check_end_to_end(module, cfg, runner, run_dir, printed):
 
 def check_provenance(source, code_dir):
     """A run in a git checkout records its HEAD (outside one, that it is not in one)."""
-    head = subprocess.run(["git", "-C", str(code_dir), "rev-parse", "HEAD"], capture_output=True,
-                          text=True)
+    head = subprocess.run(
+        ["git", "-C", str(code_dir), "rev-parse", "HEAD"], capture_output=True, text=True
+    )
     expected = head.stdout.strip() if head.returncode == 0 else "not a git checkout"
     assert source["commit"] == expected
     assert isinstance(source["dirty"], bool) == (head.returncode == 0)
@@ -289,15 +362,23 @@ def test_mlp_is_cleanrls_orthogonal_tanh_net_at_the_value_budget():
     assert hidden == 163 and abs(value / 38_000 - 1) < 0.01 and 44_000 < policy < 50_000
     actor = rpo_mlp.init_network(jax.random.PRNGKey(0), 67, 42, hidden, cfg)
     critic = rpo_mlp.init_network(jax.random.PRNGKey(1), 67, 1, hidden, cfg)
-    for weight, gain in ((actor["layer0"]["weight"], 2 ** 0.5), (actor["layer1"]["weight"], 2 ** 0.5),
-                         (actor["layer2"]["weight"], 0.01), (critic["layer2"]["weight"], 1.0)):
+    for weight, gain in (
+        (actor["layer0"]["weight"], 2**0.5),
+        (actor["layer1"]["weight"], 2**0.5),
+        (actor["layer2"]["weight"], 0.01),
+        (critic["layer2"]["weight"], 1.0),
+    ):
         short = min(weight.shape)
         gram = weight @ weight.T if weight.shape[0] == short else weight.T @ weight
-        np.testing.assert_allclose(gram, gain ** 2 * np.eye(short), atol=1e-5 * max(gain ** 2, 1))
+        np.testing.assert_allclose(gram, gain**2 * np.eye(short), atol=1e-5 * max(gain**2, 1))
     x = jax.random.normal(jax.random.PRNGKey(2), (5, 67))
     h = np.tanh(np.tanh(np.asarray(x) @ actor["layer0"]["weight"]) @ actor["layer1"]["weight"])
-    np.testing.assert_allclose(rpo_mlp.apply_network(actor, x, cfg),
-                               h @ np.asarray(actor["layer2"]["weight"]), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(
+        rpo_mlp.apply_network(actor, x, cfg),
+        h @ np.asarray(actor["layer2"]["weight"]),
+        rtol=1e-4,
+        atol=1e-6,
+    )
 
 
 def test_mlp_brax_widths_are_brax_ppos_4_x_32_policy_and_5_x_256_value_networks():
@@ -306,26 +387,36 @@ def test_mlp_brax_widths_are_brax_ppos_4_x_32_policy_and_5_x_256_value_networks(
     # (4 + 1) 256 + 4 (257 x 256) + 257; --hidden does not enter.
     assert rpo_mlp.network_sizes(4, 2, 7, cfg) == (3_460, 264_705)
     assert rpo_mlp.network_sizes(4, 2, 7, dataclasses.replace(cfg, widths="brax-policy")) == (
-        3_460, 5 * 7 + 8 * 7 + 8)
+        3_460,
+        5 * 7 + 8 * 7 + 8,
+    )
     assert rpo_mlp.network_sizes(4, 2, 7, dataclasses.replace(cfg, widths="brax-value")) == (
-        5 * 7 + 8 * 7 + 8 * 4, 264_705)
+        5 * 7 + 8 * 7 + 8 * 4,
+        264_705,
+    )
     critic = rpo_mlp.init_network(jax.random.PRNGKey(0), 4, 1, 7, cfg)
     x = np.asarray(jax.random.normal(jax.random.PRNGKey(1), (3, 4)))
     h = x
     for i in range(5):  # five hidden SiLU layers, then a linear output
         h = h @ np.asarray(critic[f"layer{i}"]["weight"])
         h = h / (1 + np.exp(-h))
-    np.testing.assert_allclose(rpo_mlp.apply_network(critic, x, cfg),
-                               h @ np.asarray(critic["layer5"]["weight"]), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        rpo_mlp.apply_network(critic, x, cfg),
+        h @ np.asarray(critic["layer5"]["weight"]),
+        rtol=1e-4,
+        atol=1e-5,
+    )
     assert rpo_mlp.PRESETS["brax"]["widths"] == "brax" and "widths" not in rpo_mlp.PRESETS["tuned"]
 
 
 def test_hidden_at_brax_widths_is_refused_with_one_line(capsys):
     code = rpo_mlp.main(["--preset", "brax", "--hidden", "64", "--task", "CartpoleBalance"])
     lines = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and lines == ["error: --hidden 64 sizes no layer at --widths brax (as "
-                                   "--preset brax sets); give --widths hidden, brax-policy or "
-                                   "brax-value with it"]
+    assert code == 2 and lines == [
+        "error: --hidden 64 sizes no layer at --widths brax (as "
+        "--preset brax sets); give --widths hidden, brax-policy or "
+        "brax-value with it"
+    ]
     cfg = rpo_mlp.Config(preset="brax", widths="hidden", hidden=64)  # the ablation's way
     rpo_mlp.validate_network(cfg)
 
@@ -337,8 +428,10 @@ def test_seeds_initialise_one_after_another_so_that_no_batch_of_qrs_deadlocks_th
 
     def init(key):
         actor_key, critic_key = jax.random.split(key)
-        return (rpo_mlp.init_network(actor_key, 5, 2, 7, cfg),
-                rpo_mlp.init_network(critic_key, 5, 1, 7, cfg))
+        return (
+            rpo_mlp.init_network(actor_key, 5, 2, 7, cfg),
+            rpo_mlp.init_network(critic_key, 5, 1, 7, cfg),
+        )
 
     trainer = types.SimpleNamespace(cfg=types.SimpleNamespace(seed=5, num_seeds=3), init=init)
     program = str(jax.make_jaxpr(lambda: common.init_runners(trainer))())
@@ -348,8 +441,9 @@ def test_seeds_initialise_one_after_another_so_that_no_batch_of_qrs_deadlocks_th
     seeds = common.init_runners(trainer)
     for s in range(3):  # what each seed's own key gives (another program: to rounding)
         single = jax.jit(init)(jax.random.PRNGKey(5 + s))
-        chex.assert_trees_all_close(jax.tree_util.tree_map(lambda x: x[s], seeds), single,
-                                    rtol=1e-5, atol=1e-6)
+        chex.assert_trees_all_close(
+            jax.tree_util.tree_map(lambda x: x[s], seeds), single, rtol=1e-5, atol=1e-6
+        )
 
 
 @pytest.mark.parametrize("module", [rpo_trukan, rpo_mlp])
@@ -365,8 +459,11 @@ def test_a_preset_sets_its_flags_and_an_explicit_flag_wins(module):
     brax = module.PRESETS["brax"]
     assert brax["gamma"] != 0.97 and brax["normalize_rewards"] is False
     cfg, given, _, _ = common.parse_args(
-        module.Config, ["--gamma", "0.97", "--preset", "brax", "--normalize-rewards"], "",
-        module.PRESETS)
+        module.Config,
+        ["--gamma", "0.97", "--preset", "brax", "--normalize-rewards"],
+        "",
+        module.PRESETS,
+    )
     assert cfg.gamma == 0.97 and cfg.normalize_rewards  # explicit, before or after --preset
     assert cfg.unroll_length == brax["unroll_length"]
     assert set(given) == {"gamma", "preset", "normalize_rewards"}
@@ -400,9 +497,21 @@ def test_help_lists_every_presets_flags(capsys):
 
 
 def test_config_json_records_the_preset_and_the_flags_it_set(tmp_path):
-    cfg, _, _, _ = common.parse_args(rpo_mlp.Config, [
-        "--preset", "brax", "--task", "CartpoleBalance", "--num-envs", "8", "--num-eval-envs",
-        "2"], "", rpo_mlp.PRESETS)
+    cfg, _, _, _ = common.parse_args(
+        rpo_mlp.Config,
+        [
+            "--preset",
+            "brax",
+            "--task",
+            "CartpoleBalance",
+            "--num-envs",
+            "8",
+            "--num-eval-envs",
+            "2",
+        ],
+        "",
+        rpo_mlp.PRESETS,
+    )
     config = common.run_config(rpo_mlp.make_train(cfg))  # builds the envs, compiles nothing
     assert config["preset"] == "brax" and config["preset_flags"] == rpo_mlp.PRESETS["brax"]
     assert {k: config[k] for k in rpo_mlp.PRESETS["brax"]} == rpo_mlp.PRESETS["brax"]

@@ -13,16 +13,27 @@ def test_bench_tiny_writes_every_section(tmp_path, capsys):
     report = json.loads(out.read_text())
     assert report["env_only"]["sps"] > 0 and report["env_only_lockstep"]["sps"] > 0
     assert report["reset_cost"]["reset_in_steps"] > 0
-    assert set(report["network"]) == {"TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN",
-                                      "TruKAN per-output", "MLP h=180 ->42", "MLP h=163 ->1"}
+    assert set(report["network"]) == {
+        "TruKAN-Fixed",
+        "TruKAN-Learnable",
+        "KAN",
+        "SineKAN",
+        "TruKAN per-output",
+        "MLP h=180 ->42",
+        "MLP h=163 ->1",
+    }
     policies = [row for name, row in report["network"].items() if name != "MLP h=163 ->1"]
     assert all(abs(row["params"] / 50_000 - 1) < 0.05 for row in policies), "the policy budget"
     assert report["network"]["MLP h=180 ->42"]["x_mlp"] == 1.0  # each ratio is to this one
     for row in report["network"].values():
         assert row["ms_p10"] <= row["ms"] <= row["ms_p90"]
     profile = report["profile"]
-    assert {"SineKAN, forward only", "SineKAN, jnp.sin", "TruKAN-Fixed, no LayerNorm",
-            "KAN, forward only"} <= set(profile) and profile["MLP h=180 ->42"]["x_mlp"] == 1.0
+    assert {
+        "SineKAN, forward only",
+        "SineKAN, jnp.sin",
+        "TruKAN-Fixed, no LayerNorm",
+        "KAN, forward only",
+    } <= set(profile) and profile["MLP h=180 ->42"]["x_mlp"] == 1.0
     assert bench.rpo_sinekan.sine is not jax.numpy.sin  # the profile's variants are copies
     table = capsys.readouterr().out
     assert "env only (as training)" in table and "MLP h=180 ->42 (net only)" in table
@@ -68,7 +79,25 @@ def test_brax_ppo_deterministic_eval_reaches_brax_and_config_json(tmp_path, monk
     monkeypatch.setattr(brax_ppo.common, "plot_learning_curve", lambda run_dir: None)
     for flags, name in (([], "sampled"), (["--deterministic-eval"], "mean")):
         run_dir = tmp_path / name
-        assert brax_ppo.main(["--task", "PointMass", "--num-envs", "64", "--total-steps", "307200",
-                              "--eval-every", "307200", "--run-dir", str(run_dir), *flags]) == 0
-        assert json.loads((run_dir / "config.json").read_text())["deterministic_eval"] == bool(flags)
+        assert (
+            brax_ppo.main(
+                [
+                    "--task",
+                    "PointMass",
+                    "--num-envs",
+                    "64",
+                    "--total-steps",
+                    "307200",
+                    "--eval-every",
+                    "307200",
+                    "--run-dir",
+                    str(run_dir),
+                    *flags,
+                ]
+            )
+            == 0
+        )
+        assert json.loads((run_dir / "config.json").read_text())["deterministic_eval"] == bool(
+            flags
+        )
     assert [config.deterministic_eval for config in seen] == [False, True]

@@ -31,8 +31,9 @@ def _zero_layer(module, cfg, **set_leaves):
 def _only_edge_00(curves):
     importance = curves["importance"]
     assert np.unravel_index(np.argmax(importance), importance.shape) == (0, 0)
-    np.testing.assert_allclose(np.delete(curves["phi"].reshape(len(curves["grid"]), -1), 0, 1), 0,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        np.delete(curves["phi"].reshape(len(curves["grid"]), -1), 0, 1), 0, atol=1e-6
+    )
 
 
 def test_trukan_edge_set_to_x_squared_is_x_squared_and_ranks_first():
@@ -44,12 +45,14 @@ def test_trukan_edge_set_to_x_squared_is_x_squared_and_ranks_first():
     chex.assert_shape(curves["phi"], (200, 3, 2))
     # the grid spans what each input saw in the episode
     np.testing.assert_allclose(curves["grid"][[0, -1]], [OBS.min(0), OBS.max(0)], rtol=1e-6)
-    np.testing.assert_allclose(curves["phi"][:, 0, 0], curves["grid"][:, 0] ** 2, rtol=1e-5,
-                               atol=1e-7)
+    np.testing.assert_allclose(
+        curves["phi"][:, 0, 0], curves["grid"][:, 0] ** 2, rtol=1e-5, atol=1e-7
+    )
     np.testing.assert_allclose(curves["importance"][0, 0], np.std(OBS[:, 0] ** 2), rtol=1e-5)
     _only_edge_00(curves)
-    np.testing.assert_allclose(curves["knots"], np.tile([-2 / 3, -1 / 3, 0, 1 / 3, 2 / 3], (3, 1)),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        curves["knots"], np.tile([-2 / 3, -1 / 3, 0, 1 / 3, 2 / 3], (3, 1)), atol=1e-6
+    )
 
 
 def test_trukan_edges_see_the_layer_normed_inputs_and_per_output_knots():
@@ -57,15 +60,16 @@ def test_trukan_edges_see_the_layer_normed_inputs_and_per_output_knots():
     actor = {"layer0": rpo_trukan.init_network(jnp.zeros(2, jnp.uint32), 3, 1, 2, cfg)["layer0"]}
     curves = common.edge_curves(rpo_trukan, actor, IDENTITY, jnp.asarray(OBS), cfg)
     centred = OBS - OBS.mean(1, keepdims=True)
-    normed = centred / np.sqrt((centred ** 2).mean(1, keepdims=True) + 1e-5)
+    normed = centred / np.sqrt((centred**2).mean(1, keepdims=True) + 1e-5)
     np.testing.assert_allclose(curves["inputs"], normed, rtol=1e-4, atol=1e-5)
     chex.assert_shape([curves["knots"], curves["initial_knots"]], [(3, 2, 5), (3, 2, 5)])
     # phi on the observed inputs, summed over inputs, plus the bias is the layer's output
     layer = actor["layer0"]
     direct = rpo_trukan.apply_layer(layer, jnp.asarray(OBS), cfg)
     edges = rpo_trukan.edge_functions(layer, jnp.asarray(OBS), cfg)
-    np.testing.assert_allclose(edges["phi"](edges["inputs"]).sum(1) + layer["bias"], direct,
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        edges["phi"](edges["inputs"]).sum(1) + layer["bias"], direct, rtol=1e-5, atol=1e-6
+    )
 
 
 def test_kan_edge_with_only_the_silu_branch_is_silu():
@@ -75,8 +79,9 @@ def test_kan_edge_with_only_the_silu_branch_is_silu():
     actor = _zero_layer(rpo_kan, cfg, base_weight=jnp.asarray(base))
     curves = common.edge_curves(rpo_kan, actor, IDENTITY, jnp.asarray(OBS), cfg)
     grid = curves["grid"][:, 0]
-    np.testing.assert_allclose(curves["phi"][:, 0, 0], grid / (1 + np.exp(-grid)), rtol=1e-5,
-                               atol=1e-7)
+    np.testing.assert_allclose(
+        curves["phi"][:, 0, 0], grid / (1 + np.exp(-grid)), rtol=1e-5, atol=1e-7
+    )
     _only_edge_00(curves)
 
 
@@ -89,8 +94,9 @@ def test_sinekan_edge_with_one_amplitude_is_one_sine():
     curves = common.edge_curves(rpo_sinekan, actor, IDENTITY, jnp.asarray(OBS), cfg)
     phase = float(rpo_sinekan.sine_phases(3, cfg.grid)[0, 1])
     grid = curves["grid"][:, 0]
-    np.testing.assert_allclose(curves["phi"][:, 0, 0], 0.5 * np.sin(2 * grid + phase), rtol=1e-5,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        curves["phi"][:, 0, 0], 0.5 * np.sin(2 * grid + phase), rtol=1e-5, atol=1e-6
+    )
     _only_edge_00(curves)
 
 
@@ -100,8 +106,9 @@ def short_run(trukan_run):
     return trukan_run[2]
 
 
-def test_every_kan_run_ends_with_an_edges_png_and_the_command_draws_one(short_run, tmp_path,
-                                                                         capsys, monkeypatch):
+def test_every_kan_run_ends_with_an_edges_png_and_the_command_draws_one(
+    short_run, tmp_path, capsys, monkeypatch
+):
     assert (short_run / "edges.png").stat().st_size > 10_000
     out = tmp_path / "edges.png"
     assert analyze.main(["edges", str(short_run), "-o", str(out), "--top", "4"]) == 0
@@ -120,16 +127,32 @@ def test_every_kan_run_ends_with_an_edges_png_and_the_command_draws_one(short_ru
     assert set(replayed[0]) == set(drawn)
     for name in drawn:
         atol = 5e-2 if name == "inputs" else 1e-4
-        np.testing.assert_allclose(replayed[0][name], drawn[name], rtol=1e-4, atol=atol,
-                                   err_msg=name)
+        np.testing.assert_allclose(
+            replayed[0][name], drawn[name], rtol=1e-4, atol=atol, err_msg=name
+        )
 
 
 def test_video_renders_the_asked_frames_at_the_asked_size(short_run, tmp_path, capsys):
     import imageio_ffmpeg
 
     out = tmp_path / "episode.mp4"
-    assert analyze.main(["video", str(short_run), "-o", str(out), "--steps", "12",
-                        "--width", "64", "--height", "48"]) == 0
+    assert (
+        analyze.main(
+            [
+                "video",
+                str(short_run),
+                "-o",
+                str(out),
+                "--steps",
+                "12",
+                "--width",
+                "64",
+                "--height",
+                "48",
+            ]
+        )
+        == 0
+    )
     assert "rendered 12/12 frames" in capsys.readouterr().out
     frames, _ = imageio_ffmpeg.count_frames_and_secs(str(out))
     reader = imageio_ffmpeg.read_frames(str(out))
@@ -141,20 +164,28 @@ def test_video_renders_the_asked_frames_at_the_asked_size(short_run, tmp_path, c
 
 
 @pytest.mark.parametrize("case", ["missing", "foreign", "mlp", "no-checkpoint"])
-def test_edges_of_a_missing_foreign_or_mlp_run_is_one_line_and_exit_2(case, short_run, tmp_path,
-                                                                      capsys):
+def test_edges_of_a_missing_foreign_or_mlp_run_is_one_line_and_exit_2(
+    case, short_run, tmp_path, capsys
+):
     run_dir = tmp_path / case
     if case != "missing":
         run_dir.mkdir()
         config = json.loads((short_run / "config.json").read_text())
-        config = {"foreign": {"tool": "other"}, "mlp": {**config, "algorithm": "rpo_mlp"},
-                  "no-checkpoint": config}[case]
+        config = {
+            "foreign": {"tool": "other"},
+            "mlp": {**config, "algorithm": "rpo_mlp"},
+            "no-checkpoint": config,
+        }[case]
         (run_dir / "config.json").write_text(json.dumps(config))
     assert analyze.main(["edges", str(run_dir), "-o", str(tmp_path / "x.png")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: "), err
-    assert {"missing": "is not a run directory", "foreign": "does not name the rpo file",
-            "mlp": "no edge functions", "no-checkpoint": "does not exist"}[case] in err[0]
+    assert {
+        "missing": "is not a run directory",
+        "foreign": "does not name the rpo file",
+        "mlp": "no edge functions",
+        "no-checkpoint": "does not exist",
+    }[case] in err[0]
     assert not (tmp_path / "x.png").exists()
 
 

@@ -36,13 +36,17 @@ def common_load(run_dir, like):
     return common.load_checkpoint(run_dir / "checkpoint.npz", like)[0]
 
 
-def test_a_run_killed_with_sigkill_and_resumed_ends_with_the_same_parameters(finished_run,
-                                                                            tmp_path):
+def test_a_run_killed_with_sigkill_and_resumed_ends_with_the_same_parameters(
+    finished_run, tmp_path
+):
     full_dir, full = finished_run
     run_dir = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, str(ROOT / "rpo_trukan.py"), *SMALL,
-                             "--run-dir", str(run_dir)], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "rpo_trukan.py"), *SMALL, "--run-dir", str(run_dir)],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     metrics = run_dir / "metrics.jsonl"
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None:
@@ -59,13 +63,17 @@ def test_a_run_killed_with_sigkill_and_resumed_ends_with_the_same_parameters(fin
     chex.assert_trees_all_close(resumed.params, full.params, rtol=1e-5, atol=1e-6)
     records = [json.loads(line) for line in metrics.read_text().splitlines()]
     assert [r["env_steps"] for r in records] == [4096 * i for i in range(9)]
-    full_records = [json.loads(line) for line in (full_dir / "metrics.jsonl").read_text().splitlines()]
+    full_records = [
+        json.loads(line) for line in (full_dir / "metrics.jsonl").read_text().splitlines()
+    ]
     assert [r["eval_return_mean"] for r in records] == pytest.approx(
-        [r["eval_return_mean"] for r in full_records], rel=1e-4)
+        [r["eval_return_mean"] for r in full_records], rel=1e-4
+    )
 
 
 def test_a_nan_stops_the_run_naming_the_step_and_keeps_the_last_checkpoint(
-        finished_run, tmp_path, capsys):
+    finished_run, tmp_path, capsys
+):
     run_dir = tmp_path / "nan"
     shutil.copytree(finished_run[0], run_dir)
     # A finite but huge critic bias: the values' squares overflow inside the next chunk. Data,
@@ -90,25 +98,33 @@ def _error_line(capsys):
     return lines[0]
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--task", "humanoid"], "unknown task 'humanoid'"),
-    (["--num-envs", "0"], "--num-envs must be positive"),
-    (["--total-steps", "-5"], "--total-steps must be positive"),
-    (["--num-envs", "3", "--unroll-length", "5"], "not divisible into 32 minibatches"),
-    (["--num-minibatches", "64", "--accumulate", "24"], "not a multiple of --accumulate 24"),
-    (["--num-knots", "0"], "--order and --num-knots must be >= 1"),
-    (["--target-kl", "-0.1"], "--target-kl must be >= 0 (0: off)"),
-    (["--head-scale", "0"], "--head-scale must be positive"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--task", "humanoid"], "unknown task 'humanoid'"),
+        (["--num-envs", "0"], "--num-envs must be positive"),
+        (["--total-steps", "-5"], "--total-steps must be positive"),
+        (["--num-envs", "3", "--unroll-length", "5"], "not divisible into 32 minibatches"),
+        (["--num-minibatches", "64", "--accumulate", "24"], "not a multiple of --accumulate 24"),
+        (["--num-knots", "0"], "--order and --num-knots must be >= 1"),
+        (["--target-kl", "-0.1"], "--target-kl must be >= 0 (0: off)"),
+        (["--head-scale", "0"], "--head-scale must be positive"),
+    ],
+)
 def test_bad_sizes_and_names_give_one_line_and_exit_2(args, message, capsys, tmp_path):
     assert R.main(args + ["--run-dir", str(tmp_path / "never")]) == 2
     assert message in _error_line(capsys)
     assert not (tmp_path / "never").exists()
 
 
-@pytest.mark.parametrize("args, full", [(["--total-step", "10"], "--total-steps"),
-                                        (["--learning-r=0.5"], "--learning-rate"),
-                                        (["--no-clip-val"], "--no-clip-value")])
+@pytest.mark.parametrize(
+    "args, full",
+    [
+        (["--total-step", "10"], "--total-steps"),
+        (["--learning-r=0.5"], "--learning-rate"),
+        (["--no-clip-val"], "--no-clip-value"),
+    ],
+)
 def test_an_abbreviated_flag_is_refused_naming_the_full_one(args, full, capsys):
     with pytest.raises(SystemExit) as exit_info:
         R.main(args)
@@ -124,8 +140,9 @@ def test_the_given_flags_are_what_was_parsed_in_any_spelling():
     assert cfg.gamma == R.PRESETS["tuned"]["gamma"] and "gamma" not in given  # the preset's
 
 
-def test_resume_with_more_total_steps_extends_the_run_and_records_the_resume(finished_run,
-                                                                            tmp_path):
+def test_resume_with_more_total_steps_extends_the_run_and_records_the_resume(
+    finished_run, tmp_path
+):
     run_dir = tmp_path / "extended"
     shutil.copytree(finished_run[0], run_dir)
     assert R.main(["--resume", str(run_dir), "--total-steps", str(9 * 4096)]) == 0
@@ -176,10 +193,16 @@ def test_resume_with_another_model_or_config_is_refused(finished_run, capsys):
 
 
 def test_the_cli_prints_no_traceback_on_bad_input():
-    result = subprocess.run([sys.executable, str(ROOT / "rpo_trukan.py"), "--num-envs", "-1"],
-                            capture_output=True, text=True, cwd=ROOT)
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "rpo_trukan.py"), "--num-envs", "-1"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert result.returncode == 2
-    assert "Traceback" not in result.stderr and "error: --num-envs must be positive" in result.stderr
+    assert (
+        "Traceback" not in result.stderr and "error: --num-envs must be positive" in result.stderr
+    )
 
 
 def test_distributed_without_a_run_dir_is_refused(capsys):
@@ -191,10 +214,27 @@ def test_distributed_into_an_existing_run_dir_is_refused_by_every_process(finish
     """Process 1 alone, its coordinator never started: it must refuse the existing run dir
     itself (exit 2) instead of waiting for process 0, which is the one that would notice."""
     run_dir, _ = finished_run
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COORDINATOR_ADDRESS": f"localhost:{free_port()}",
-           "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1"}
-    host = subprocess.run([sys.executable, str(ROOT / "rpo_trukan.py"), *SMALL, "--distributed",
-                           "--run-dir", str(run_dir)], cwd=ROOT, env=env, capture_output=True,
-                          text=True, timeout=120)
+    env = {
+        **os.environ,
+        "JAX_PLATFORMS": "cpu",
+        "JAX_COORDINATOR_ADDRESS": f"localhost:{free_port()}",
+        "JAX_NUM_PROCESSES": "2",
+        "JAX_PROCESS_ID": "1",
+    }
+    host = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "rpo_trukan.py"),
+            *SMALL,
+            "--distributed",
+            "--run-dir",
+            str(run_dir),
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert host.returncode == 2
     assert "already exists" in host.stderr.strip().splitlines()[-1]

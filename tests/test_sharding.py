@@ -24,8 +24,13 @@ def _records(run_dir):
     return [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
 
 
-def _same(records_a, records_b, keys=("eval_return_mean", "policy_loss", "value_loss", "entropy"),
-          atol=1e-6, rtol=1e-4):
+def _same(
+    records_a,
+    records_b,
+    keys=("eval_return_mean", "policy_loss", "value_loss", "entropy"),
+    atol=1e-6,
+    rtol=1e-4,
+):
     for a, b in zip(records_a, records_b, strict=True):
         assert (a["seed"], a["env_steps"]) == (b["seed"], b["env_steps"])
         for key in keys:
@@ -35,14 +40,21 @@ def _same(records_a, records_b, keys=("eval_return_mean", "policy_loss", "value_
 
 def _start_trukan(args, env):
     """rpo_trukan.py in a process of its own, its output piped (read it with communicate)."""
-    return subprocess.Popen([sys.executable, str(ROOT / "rpo_trukan.py"), *args], cwd=ROOT,
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, str(ROOT / "rpo_trukan.py"), *args],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _start_on_cpu_devices(count, args, run_dir):
-    return _start_trukan(args + ["--run-dir", str(run_dir)],
-                         {**os.environ, "JAX_PLATFORMS": "cpu",
-                          "XLA_FLAGS": _xla_flags(count)})
+    return _start_trukan(
+        args + ["--run-dir", str(run_dir)],
+        {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": _xla_flags(count)},
+    )
 
 
 def _xla_flags(devices):
@@ -113,7 +125,8 @@ def test_the_console_counts_env_steps_per_seed_as_the_header_and_the_last_line(t
 def test_each_seed_of_a_multi_seed_run_equals_its_single_seed_run(three_seeds, seed_one):
     records = _records(three_seeds[0])
     assert [(r["seed"], r["env_steps"]) for r in records] == [
-        (s, step) for step in (0, 4096, 8192) for s in (0, 1, 2)]
+        (s, step) for step in (0, 4096, 8192) for s in (0, 1, 2)
+    ]
     # vmap's batched matmuls sum in another order than the single-seed program's, and RL
     # feedback grows the difference (measured at b8a74f5: 4e-4 relative on an eval return of
     # 0.0035 after two chunks, 2e-5 on the value loss); a seed mix-up is a different run.
@@ -143,20 +156,31 @@ def test_two_hosts_with_distributed_match_the_single_process_run(two_devices, tm
     args = [*TWO_CHUNKS, "--num-seeds", "2"]
     cpu = {**os.environ, "JAX_PLATFORMS": "cpu"}
     port = free_port()
-    hosts = [_start_trukan(args + ["--distributed", "--run-dir", str(tmp_path / "multi")],
-                           {**cpu, "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
-                            "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": str(i),
-                            "XLA_FLAGS": _xla_flags(1)})
-             for i in range(2)]
+    hosts = [
+        _start_trukan(
+            args + ["--distributed", "--run-dir", str(tmp_path / "multi")],
+            {
+                **cpu,
+                "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
+                "JAX_NUM_PROCESSES": "2",
+                "JAX_PROCESS_ID": str(i),
+                "XLA_FLAGS": _xla_flags(1),
+            },
+        )
+        for i in range(2)
+    ]
     outputs = [process.communicate(timeout=600) for process in hosts]
     assert [host.returncode for host in hosts] == [0, 0], outputs[0][1][-2000:]
     assert "on 2 device(s)" in outputs[0][0] and "eval return" in outputs[0][0]
-    assert "RPO on" not in outputs[1][0] and "eval return" not in outputs[1][0], \
+    assert "RPO on" not in outputs[1][0] and "eval return" not in outputs[1][0], (
         "process 0 alone prints (gloo's own lines aside)"
+    )
     single_dir, single = two_devices()
     _same(_records(tmp_path / "multi"), single)
     like = fresh_runners(R, common.parse_args(R.Config, args)[0])
     chex.assert_trees_all_close(
         common.load_checkpoint(tmp_path / "multi" / "checkpoint.npz", like)[0].params,
         common.load_checkpoint(single_dir / "checkpoint.npz", like)[0].params,
-        rtol=1e-5, atol=1e-6)
+        rtol=1e-5,
+        atol=1e-6,
+    )
