@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 NOW := $(shell date +%Y%m%d-%H%M%S)
 
-.PHONY: install test run render-libs plot bench reproduce reproduce-cpu clean
+.PHONY: install lint test run render-libs plot bench reproduce reproduce-cpu clean
 
 install: $(STAMP)
 
@@ -14,6 +14,11 @@ $(STAMP): requirements.txt
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -r requirements.txt
 	touch $(STAMP)
+
+# ruff: the formatter's layout and the linter's rules (pyproject.toml).
+lint: install
+	$(BIN)/ruff format --check .
+	$(BIN)/ruff check .
 
 # Two pytest-xdist workers, each test file one unit (tests/conftest.py says why).
 test: install render-libs

@@ -74,7 +74,8 @@ def plot_runs(run_dirs: list[str], out: str, by_setting: bool = False) -> None:
     the mean over seeds, shaded over their min-max, or over its episodes' for a one-seed
     curve."""
     runs = load_runs(run_dirs, by_setting)
-    curves, plt = cell_curves(runs), common.pyplot()
+    curves = cell_curves(runs)
+    plt = common.pyplot()
     tasks = sorted({task for task, _ in curves}, key=task_order)
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
@@ -277,7 +278,8 @@ def render_frames(
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
     model.vis.global_.offheight = max(model.vis.global_.offheight, height)
     data = mujoco.MjData(model)
-    frames, start = [], time.time()
+    frames = []
+    start = time.time()
     with mujoco.Renderer(model, height, width) as renderer:
         for n, q in enumerate(qpos, 1):
             data.qpos[:] = q

@@ -80,7 +80,8 @@ def reset_cost(task: str, num_envs: int, repeats: int) -> dict:
     steps a reset costs. Some DM Control resets step the physics until it settles."""
     env = common.make_env(task, num_envs)
     keys = jax.random.split(jax.random.PRNGKey(0), num_envs)
-    reset, step = jax.vmap(env.env.reset), jax.vmap(env.env.step)
+    reset = jax.vmap(env.env.reset)
+    step = jax.vmap(env.env.step)
     state = jax.jit(reset)(keys)
     _, reset_s = timed(reset, keys, repeats=repeats)
     _, step_s = timed(step, state, jnp.zeros((num_envs, env.action_size)), repeats=repeats)
@@ -186,7 +187,8 @@ def network_profile(batch: int, repeats: int) -> dict:
             (rpo_trukan, "bif"),
         )
     )
-    with_sin.sine, without_sine.sine = jnp.sin, lambda t: t
+    with_sin.sine = jnp.sin
+    without_sine.sine = lambda t: t
     fixed_freq.sinekan_basis = lambda x, freq, phases: rpo_sinekan.sinekan_basis(
         x, jax.lax.stop_gradient(freq), phases
     )
@@ -264,14 +266,16 @@ def brax_ppo_throughput(task: str, num_envs: int, tiny: bool) -> dict:
     """Playground's own Brax PPO (its DM Control config) at the same env count, for reference."""
     config = brax_ppo.playground_config(task)
     if tiny:
-        config.batch_size, config.num_minibatches = num_envs, 4
+        config.batch_size = num_envs
+        config.num_minibatches = 4
     config.num_envs = num_envs
     # three updates with an eval after each: Playground's 10 resets per eval would train ten
     # updates between two evals
     config.num_resets_per_eval = 1
     config.num_timesteps = 3 * brax_ppo.steps_per_update(config)
     config.num_evals = 4
-    times, sps = [time.time()], []
+    times = [time.time()]
+    sps = []
 
     def progress(_, metrics):
         times.append(time.time())
@@ -386,7 +390,10 @@ def main(argv=None) -> int:
     )
     args = parser.parse_args(argv)
     if args.tiny:
-        args.num_envs, args.net_batch, args.repeats, args.unroll = 8, 256, 2, 4
+        args.num_envs = 8
+        args.net_batch = 256
+        args.repeats = 2
+        args.unroll = 4
     report = {
         "device": jax.devices()[0].device_kind,
         "task": args.task,

@@ -53,12 +53,12 @@ def eval_interval(config, total_steps: int, eval_every: int) -> int:
     block = steps_per_update(config) * max(config.num_resets_per_eval, 1)
     interval = max(1, round(eval_every / block)) * block
     if total_steps <= 0 or total_steps % interval:
+        suggestion = max(1, round(total_steps / interval)) * interval
         raise ValueError(
             f"Brax PPO at {config.num_envs} envs evaluates every multiple of {block:,} env steps "
             f"({steps_per_update(config):,} per update x {max(config.num_resets_per_eval, 1)} "
             f"resets); --total-steps {total_steps:,} is not a whole number of its "
-            f"{interval:,}-step eval intervals (e.g. {max(1, round(total_steps / interval)) * interval:,}"
-            f", or a smaller --eval-every)"
+            f"{interval:,}-step eval intervals (e.g. {suggestion:,}, or a smaller --eval-every)"
         )
     return interval
 

@@ -25,13 +25,13 @@ import time
 import types
 import typing
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 
 # MuJoCo's headless OpenGL, read once when mujoco is first imported: EGL (the NVIDIA driver's on
 # a GPU machine, Mesa's software llvmpipe on a CPU one), or OSMesa where no libEGL is installed.
@@ -329,7 +329,39 @@ def make_evaluator(env: VecEnv, policy_fn: PolicyFn) -> Callable[[Any, jax.Array
     return jax.jit(evaluate)
 
 
+# === Network sizing ==========================================================================
+# Each rpo file's choose_hidden: the width at which its networks fit the paper's budgets.
+
+
+def count_params(tree: Any, leave_out: tuple[str, ...] = ()) -> int:
+    """Parameters in a pytree of arrays, skipping the leaves whose dict key is in leave_out."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return sum(
+        int(np.prod(x.shape))
+        for path, x in leaves
+        if getattr(path[-1], "key", None) not in leave_out
+    )
+
+
+def width_for_budget(sizes_at: Callable[[int], tuple[int, int]], targets: tuple[int, int]) -> int:
+    """The hidden width whose (policy, value) counts sizes_at(width) are nearest (summed
+    relative error) the targets. Every count is a quadratic in the width (edges between
+    hidden layers grow as h^2), so three real inits fix it and the search costs nothing."""
+    samples = np.array([sizes_at(h) for h in (1, 2, 3)], float)
+    fits = [np.polyfit([1, 2, 3], samples[:, j], 2) for j in range(2)]
+    widths = np.arange(2, 1025)
+    error = sum(
+        np.abs(np.polyval(fit, widths) / target - 1)
+        for fit, target in zip(fits, targets, strict=True)
+    )
+    return int(widths[np.argmin(error)])
+
+
 # === Run directories and logging =============================================================
+
+
+class CheckpointError(Exception):
+    """A run directory or checkpoint is missing, damaged or not what the caller expects."""
 
 
 def refuse_existing_run_dir(run_dir: str | os.PathLike) -> None:
@@ -453,8 +485,10 @@ class Progress:
     """Console lines with percent done, env steps per seed, steps/s, ETA and eval return."""
 
     def __init__(self, total_steps: int, start_step: int = 0, num_seeds: int = 1):
-        self.total_steps, self.start_step = total_steps, start_step  # per seed, as every count here
-        self.num_seeds, self.start_time = num_seeds, time.time()
+        self.total_steps = total_steps  # per seed, as every count here
+        self.start_step = start_step
+        self.num_seeds = num_seeds
+        self.start_time = time.time()
 
     def line(self, env_steps: int, records: list[dict]) -> str:
         """records: one eval record per seed. With one seed the ± is the spread of its
@@ -472,9 +506,8 @@ class Progress:
             if len(records) == 1
             else f"± {returns.std():.2f} over {len(records)} seeds"
         )
-        per_seed, over = (
-            (" per seed", f" over {self.num_seeds} seeds") if self.num_seeds > 1 else ("", "")
-        )
+        per_seed = " per seed" if self.num_seeds > 1 else ""
+        over = f" over {self.num_seeds} seeds" if self.num_seeds > 1 else ""
         return (
             f"[{100.0 * env_steps / self.total_steps:5.1f}%] steps {env_steps:>12,}{per_seed} | "
             f"{sps:>9,.0f} SPS{over} | ETA {eta} | eval return {returns.mean():8.2f} {spread}"
@@ -502,7 +535,8 @@ def init_distributed() -> None:
     """Join a multi-host run (--distributed): on SLURM, Open MPI, Kubernetes or Cloud TPU the
     cluster is detected; by hand, set JAX_COORDINATOR_ADDRESS (host:port of process 0),
     JAX_NUM_PROCESSES and JAX_PROCESS_ID on every host. CPU processes talk through gloo."""
-    count, index = os.environ.get("JAX_NUM_PROCESSES"), os.environ.get("JAX_PROCESS_ID")
+    count = os.environ.get("JAX_NUM_PROCESSES")
+    index = os.environ.get("JAX_PROCESS_ID")
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(
         num_processes=int(count) if count else None, process_id=int(index) if index else None
@@ -539,10 +573,6 @@ def fetch(tree: Any) -> Any:
 
 
 # === Checkpoints =============================================================================
-
-
-class CheckpointError(Exception):
-    """A checkpoint file is missing, damaged or does not match what the caller expects."""
 
 
 # The mjx.Data fields that the next mjx.step reads (MuJoCo's integration state, the controls
@@ -634,7 +664,7 @@ def load_checkpoint(path: str | os.PathLike, like: Any) -> tuple[Any, dict]:
             f"checkpoint {path} holds a different tree than expected "
             f"({len(header['leaf_names'])} leaves, expected {len(names)})"
         )
-    for name, (_, want), got in zip(names, expected, stored):
+    for name, (_, want), got in zip(names, expected, stored, strict=True):
         if not hasattr(want, "dtype"):  # like may hold shapes (jax.eval_shape) or arrays
             want = np.asarray(want)
         if tuple(want.shape) != got.shape or want.dtype != got.dtype:
@@ -737,27 +767,6 @@ def validate_flags(cfg: Any) -> None:
         raise ValueError(f"need 0 < --min-std < --max-std, got {cfg.min_std}, {cfg.max_std}")
     if cfg.hidden is not None and cfg.hidden <= 0:
         raise ValueError(f"--hidden must be positive, got {cfg.hidden}")
-
-
-def count_params(tree: Any, leave_out: tuple[str, ...] = ()) -> int:
-    """Parameters in a pytree of arrays, skipping the leaves whose dict key is in leave_out."""
-    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    return sum(
-        int(np.prod(x.shape))
-        for path, x in leaves
-        if getattr(path[-1], "key", None) not in leave_out
-    )
-
-
-def width_for_budget(sizes_at: Callable[[int], tuple[int, int]], targets: tuple[int, int]) -> int:
-    """The hidden width whose (policy, value) counts sizes_at(width) are nearest (summed
-    relative error) the targets. Every count is a quadratic in the width (edges between
-    hidden layers grow as h^2), so three real inits fix it and the search costs nothing."""
-    samples = np.array([sizes_at(h) for h in (1, 2, 3)], float)
-    fits = [np.polyfit([1, 2, 3], samples[:, j], 2) for j in range(2)]
-    widths = np.arange(2, 1025)
-    error = sum(np.abs(np.polyval(fit, widths) / target - 1) for fit, target in zip(fits, targets))
-    return int(widths[np.argmin(error)])
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -863,7 +872,8 @@ def parse_args(
         chosen, _ = parser.parse_known_args(argv)  # first pass: which preset
         parser.set_defaults(**presets[chosen.preset])
     args = vars(parser.parse_args(argv))
-    resume, distributed = args.pop("resume"), args.pop("distributed")
+    resume = args.pop("resume")
+    distributed = args.pop("distributed")
     suppressed = {name: argparse.SUPPRESS for name in defaults}
     given = vars(config_parser(config_cls, description, suppressed).parse_args(argv))
     given = {name: args[name] for name in given if name in defaults}  # the resolved values
@@ -907,6 +917,11 @@ def resume_config(config_cls: type, run_dir: Path, overrides: dict) -> tuple[Any
         cfg, **{k: v for k, v in overrides.items() if k in RESUMABLE_CHANGES}, run_dir=str(run_dir)
     )
     return cfg, saved["model"]
+
+
+def algorithm_module(trainer: Any):
+    """The rpo_*.py module that built `trainer` (its Config's module)."""
+    return sys.modules[type(trainer.cfg).__module__]
 
 
 def run_config(trainer: Any) -> dict:
@@ -1015,12 +1030,20 @@ class RunLog:
         compile_seconds: float,
         start: float,
     ):
-        cfg = self.cfg = trainer.cfg
-        self.run_dir, self.config, self.history, self.evaluate = run_dir, config, history, evaluate
-        self.sharding, self.compile_seconds, self.start = sharding, compile_seconds, start
-        self.writes, self.episode, self.runner = is_main_process(), None, None
+        self.cfg = trainer.cfg
+        self.run_dir = run_dir
+        self.config = config
+        self.history = history
+        self.evaluate = evaluate
+        self.sharding = sharding
+        self.compile_seconds = compile_seconds
+        self.start = start
+        self.writes = is_main_process()
+        self.episode = None  # the last evaluation's first episode, for edges.png
+        self.runner = None  # the state of the last checkpoint
         done = history[-1]["env_steps"] if history else 0
-        self.progress = Progress(num_chunks(cfg) * steps_per_chunk(cfg), done, cfg.num_seeds)
+        total = num_chunks(self.cfg) * steps_per_chunk(self.cfg)
+        self.progress = Progress(total, done, self.cfg.num_seeds)
 
     def log(self, *args, **kwargs) -> None:
         if self.writes:
@@ -1028,7 +1051,8 @@ class RunLog:
 
     def record(self, runner: Any, chunks_done: int, metrics: dict, train_seconds: float) -> None:
         """Evaluate, check, checkpoint and log the state after chunks_done chunks."""
-        cfg, env_steps = self.cfg, chunks_done * steps_per_chunk(self.cfg)
+        cfg = self.cfg
+        env_steps = chunks_done * steps_per_chunk(cfg)
         eval_start = time.time()
         keys = put_global(eval_keys(cfg, chunks_done), self.sharding.key)  # like the seeds' keys
         stats = fetch(self.evaluate(runner, keys))
@@ -1077,7 +1101,8 @@ class RunLog:
 def open_run(trainer: Any, resume: bool) -> tuple[Any, Path, dict, list[dict]]:
     """(runner, run dir, config.json's dict, the records so far): fresh runners in a new run
     directory, or with resume the run's checkpoint and its records."""
-    cfg, config = trainer.cfg, run_config(trainer)
+    cfg = trainer.cfg
+    config = run_config(trainer)
     if resume:
         run_dir = Path(cfg.run_dir)
         # init compiles once the file has been read: a missing or damaged one fails at once
@@ -1095,7 +1120,9 @@ def open_run(trainer: Any, resume: bool) -> tuple[Any, Path, dict, list[dict]]:
 
 def header_lines(trainer: Any, config: dict, run_dir: Path, done_chunks: int | None) -> list[str]:
     """What the run is: its model, sizes, batch, chunks, devices and run dir."""
-    cfg, chunks, resume = trainer.cfg, num_chunks(trainer.cfg), done_chunks is not None
+    cfg = trainer.cfg
+    chunks = num_chunks(cfg)
+    resume = done_chunks is not None
     knots = f" (knots {config['knot_params']:,} of them)" if config["knot_params"] else ""
     return [
         f"{config['model']} ({config['algorithm']}.py) on {trainer.env.name}: hidden "
@@ -1127,10 +1154,12 @@ def finish_run(trainer: Any, run: RunLog) -> None:
     """The closing line, the learning curve and (KAN models) seed 0's edges on its last
     evaluation episode."""
     history = run.history
-    first, last = (
-        np.mean([r["eval_return_mean"] for r in history if r["env_steps"] == s])
-        for s in (history[0]["env_steps"], history[-1]["env_steps"])
-    )
+
+    def mean_return_at(env_steps: int) -> float:  # over the seeds
+        return np.mean([r["eval_return_mean"] for r in history if r["env_steps"] == env_steps])
+
+    first = mean_return_at(history[0]["env_steps"])
+    last = mean_return_at(history[-1]["env_steps"])
     run.log(
         f"eval return {first:.2f} at step {history[0]['env_steps']:,} -> {last:.2f} at step "
         f"{history[-1]['env_steps']:,}"
@@ -1284,7 +1313,8 @@ def finish_axes(ax: Any, title: str, ylabel: str) -> None:
 def plot_learning_curve(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -> None:
     """RUN_DIR/learning_curve.png (or out): the run's eval return against env steps."""
     config, records = run_records(run_dir)
-    curves, plt = seed_curves(records), pyplot()
+    curves = seed_curves(records)
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5, 4))
     draw_curve(ax, config["model"], curves, records)
     # an rpo file's run (its config names the file) evaluates the mean action, brax_ppo.py's
@@ -1303,11 +1333,6 @@ def plot_learning_curve(run_dir: str | os.PathLike, out: str | os.PathLike | Non
 # === The edges picture a KAN run draws: its actor's first-layer edge functions ===============
 
 
-def algorithm_module(trainer: Any):
-    """The rpo_*.py module that built `trainer` (its Config's module)."""
-    return sys.modules[type(trainer.cfg).__module__]
-
-
 def seed_slice(tree: Any, seed: int = 0) -> Any:
     """One seed's part of a tree whose leaves carry the seed axis first."""
     return jax.tree_util.tree_map(lambda x: x[seed], tree)
@@ -1322,7 +1347,8 @@ def edge_curves(
     pykan's edge score; knots and initial_knots where the layer has them."""
     edges = module.edge_functions(actor["layer0"], normalize_obs(stats, obs), cfg)
     inputs = edges["inputs"]
-    low, high = inputs.min(0), inputs.max(0)
+    low = inputs.min(0)
+    high = inputs.max(0)
     pad = jnp.where(high - low > 1e-6, 0.0, 0.5)  # an input that never moved: a unit window
     grid = (low - pad) + (high - low + 2 * pad) * jnp.linspace(0.0, 1.0, points)[:, None]
     curves = {
@@ -1355,7 +1381,7 @@ def plot_edges(curves: dict, out: str | os.PathLike, title: str, top: int = 16) 
     fig = plt.figure(figsize=(3 * cols + 6, 2.4 * rows + 0.6), layout="constrained")
     left, right = fig.subfigures(1, 2, width_ratios=[3 * cols, 6])
     axes = left.subplots(rows, cols, squeeze=False).ravel()
-    for ax, flat in zip(axes, order):
+    for ax, flat in zip(axes, order, strict=False):  # the grid may have spare axes
         i, o = np.unravel_index(flat, importance.shape)
         ax.plot(curves["grid"][:, i], curves["phi"][:, i, o], color="C0")
         hist = ax.twinx()

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -156,7 +157,7 @@ class Config:
         "off as in efficient-kan and the paper's baseline)",
     )
 
-    def resolved(self) -> "Config":
+    def resolved(self) -> Config:
         """Fill the per-task defaults that were left unset."""
         defaults = TASK_DEFAULTS.get(self.task, TASK_DEFAULTS["walk"])
         filled = {k: v for k, v in defaults.items() if getattr(self, k) is None}
@@ -172,6 +173,20 @@ class Config:
 
 
 # === Network: B-spline KAN (efficient-kan formulation) =======================================
+# The contract: the names the RPO core and common.py call in this section. To bring your own
+# network, replace the section and define these:
+# - model_name(cfg) -> str: the name runs, tables and checkpoints carry;
+# - KNOT_LEAVES: names of parameter leaves that are positions, not weights (no weight decay,
+#   not counted for the width);
+# - param_lr_scale(name, cfg) -> float: the learning-rate multiplier of a leaf so named;
+# - validate_network(cfg): ValueError, one sentence, for network flags that cannot run;
+# - init_network(key, in_size, out_size, hidden, cfg) -> a dict of arrays: the actor
+#   (out_size = 2 x actions: the mean's and the std's raw outputs) or the critic (1);
+# - apply_network(params, x, cfg): (..., in_size) -> (..., out_size);
+# - edge_functions(layer, x, cfg) -> {"inputs", "phi", ["knots", "initial_knots"]} (optional:
+#   a KAN's univariate edges, which edges.png draws).
+# The B-spline KAN has no knots and one learning rate: its KNOT_LEAVES = () and param_lr_scale's
+# 1.0 are there only so that the core reads the same in every file.
 
 
 def model_name(cfg: Config) -> str:
@@ -289,7 +304,8 @@ def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: 
 
 def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
     """x (..., in) -> (..., out) through the three layers."""
-    lead, h = x.shape[:-1], x.reshape(-1, x.shape[-1])
+    lead = x.shape[:-1]
+    h = x.reshape(-1, x.shape[-1])
     for i in range(3):
         h = apply_layer(params[f"layer{i}"], h, cfg)
     return h.reshape(lead + h.shape[-1:])
@@ -413,7 +429,8 @@ def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config, probe=None
     log-std: the loss's gradient with respect to it is the gradient at the distribution."""
     mean, std = policy_mean_std(params["actor"], batch.obs, cfg)
     if probe is not None:
-        mean, std = mean + probe["mean"], std * jnp.exp(probe["log_std"])
+        mean = mean + probe["mean"]
+        std = std * jnp.exp(probe["log_std"])
     # how far the policy itself has moved from the rollout's, whatever RPO's z adds below
     kl_unperturbed = approx_kl(gaussian_log_prob(batch.action, mean, std), batch.logp_old)
     if cfg.perturb == "update":
@@ -462,7 +479,8 @@ def adamw_update(grads, state: AdamState, params, learning_rates, decay_mask, cf
     nu = jax.tree_util.tree_map(
         lambda v, g: cfg.adam_b2 * v + (1 - cfg.adam_b2) * g * g, state.nu, grads
     )
-    mu_correction, nu_correction = 1 - cfg.adam_b1**count, 1 - cfg.adam_b2**count
+    mu_correction = 1 - cfg.adam_b1**count
+    nu_correction = 1 - cfg.adam_b2**count
 
     def step(p, m, v, lr, decay):
         update = (m / mu_correction) / (jnp.sqrt(v / nu_correction) + cfg.adam_eps)
@@ -665,7 +683,8 @@ def make_train(cfg: Config) -> Trainer:
         runner, traj = jax.lax.scan(
             env_step, runner, jax.random.split(rollout_key, cfg.unroll_length)
         )
-        out, done = traj.out, traj.out.terminated | traj.out.truncated
+        out = traj.out
+        done = out.terminated | out.truncated
         stats = runner.obs_stats  # the rollout's statistics, so logp_old stays exact
         obs = common.normalize_obs(stats, traj.obs)
         final_obs = common.normalize_obs(stats, out.final_obs)

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -176,7 +177,7 @@ class Config:
         choices=("tanh", "silu"),
     )
 
-    def resolved(self) -> "Config":
+    def resolved(self) -> Config:
         """Fill the per-task defaults that were left unset."""
         defaults = TASK_DEFAULTS.get(self.task, TASK_DEFAULTS["walk"])
         filled = {k: v for k, v in defaults.items() if getattr(self, k) is None}
@@ -192,6 +193,21 @@ class Config:
 
 
 # === Network: MLP (CleanRL's RPO agent: tanh, orthogonal init) ===============================
+# The contract: the names the RPO core and common.py call in this section. To bring your own
+# network, replace the section and define these:
+# - model_name(cfg) -> str: the name runs, tables and checkpoints carry;
+# - KNOT_LEAVES: names of parameter leaves that are positions, not weights (no weight decay,
+#   not counted for the width);
+# - param_lr_scale(name, cfg) -> float: the learning-rate multiplier of a leaf so named;
+# - validate_network(cfg): ValueError, one sentence, for network flags that cannot run;
+# - init_network(key, in_size, out_size, hidden, cfg) -> a dict of arrays: the actor
+#   (out_size = 2 x actions: the mean's and the std's raw outputs) or the critic (1);
+# - apply_network(params, x, cfg): (..., in_size) -> (..., out_size);
+# - edge_functions(layer, x, cfg) -> {"inputs", "phi", ["knots", "initial_knots"]} (optional:
+#   a KAN's univariate edges, which edges.png draws).
+# The MLP has no knots and one learning rate: its KNOT_LEAVES = () and param_lr_scale's
+# 1.0 are there only so that the core reads the same in every file. It has no edge
+# functions (an MLP's units are not univariate).
 
 
 def model_name(cfg: Config) -> str:
@@ -371,7 +387,8 @@ def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config, probe=None
     log-std: the loss's gradient with respect to it is the gradient at the distribution."""
     mean, std = policy_mean_std(params["actor"], batch.obs, cfg)
     if probe is not None:
-        mean, std = mean + probe["mean"], std * jnp.exp(probe["log_std"])
+        mean = mean + probe["mean"]
+        std = std * jnp.exp(probe["log_std"])
     # how far the policy itself has moved from the rollout's, whatever RPO's z adds below
     kl_unperturbed = approx_kl(gaussian_log_prob(batch.action, mean, std), batch.logp_old)
     if cfg.perturb == "update":
@@ -420,7 +437,8 @@ def adamw_update(grads, state: AdamState, params, learning_rates, decay_mask, cf
     nu = jax.tree_util.tree_map(
         lambda v, g: cfg.adam_b2 * v + (1 - cfg.adam_b2) * g * g, state.nu, grads
     )
-    mu_correction, nu_correction = 1 - cfg.adam_b1**count, 1 - cfg.adam_b2**count
+    mu_correction = 1 - cfg.adam_b1**count
+    nu_correction = 1 - cfg.adam_b2**count
 
     def step(p, m, v, lr, decay):
         update = (m / mu_correction) / (jnp.sqrt(v / nu_correction) + cfg.adam_eps)
@@ -623,7 +641,8 @@ def make_train(cfg: Config) -> Trainer:
         runner, traj = jax.lax.scan(
             env_step, runner, jax.random.split(rollout_key, cfg.unroll_length)
         )
-        out, done = traj.out, traj.out.terminated | traj.out.truncated
+        out = traj.out
+        done = out.terminated | out.truncated
         stats = runner.obs_stats  # the rollout's statistics, so logp_old stays exact
         obs = common.normalize_obs(stats, traj.obs)
         final_obs = common.normalize_obs(stats, out.final_obs)

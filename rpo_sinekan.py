@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -176,7 +177,7 @@ class Config:
         choices=("reference", "g", "low"),
     )
 
-    def resolved(self) -> "Config":
+    def resolved(self) -> Config:
         """Fill the per-task defaults that were left unset."""
         defaults = TASK_DEFAULTS.get(self.task, TASK_DEFAULTS["walk"])
         filled = {k: v for k, v in defaults.items() if getattr(self, k) is None}
@@ -192,9 +193,25 @@ class Config:
 
 
 # === Network: SineKAN (Reinhardt et al.) =====================================================
+# The contract: the names the RPO core and common.py call in this section. To bring your own
+# network, replace the section and define these:
+# - model_name(cfg) -> str: the name runs, tables and checkpoints carry;
+# - KNOT_LEAVES: names of parameter leaves that are positions, not weights (no weight decay,
+#   not counted for the width);
+# - param_lr_scale(name, cfg) -> float: the learning-rate multiplier of a leaf so named;
+# - validate_network(cfg): ValueError, one sentence, for network flags that cannot run;
+# - init_network(key, in_size, out_size, hidden, cfg) -> a dict of arrays: the actor
+#   (out_size = 2 x actions: the mean's and the std's raw outputs) or the critic (1);
+# - apply_network(params, x, cfg): (..., in_size) -> (..., out_size);
+# - edge_functions(layer, x, cfg) -> {"inputs", "phi", ["knots", "initial_knots"]} (optional:
+#   a KAN's univariate edges, which edges.png draws).
+# SineKAN has no knots and one learning rate: its KNOT_LEAVES = () and param_lr_scale's
+# 1.0 are there only so that the core reads the same in every file.
 
 # Constants of the SineKAN phase-grid scale R(G) = prod_{n=1}^{G-1} (A n^-K + C).
-PHASE_A, PHASE_K, PHASE_C = 0.9724108095811765, 0.9884401790754128, 0.999449553483052
+PHASE_A = 0.9724108095811765
+PHASE_K = 0.9884401790754128
+PHASE_C = 0.999449553483052
 
 
 def model_name(cfg: Config) -> str:
@@ -227,7 +244,8 @@ def sine_phases(fan_in: int, grid: int) -> jax.Array:
 # sin t = sin r for r = t - 2 pi round(t / 2 pi) in [-pi, pi]; 2 pi in two parts, the first
 # exact in 8 bits, so that k * TWO_PI_HI is exact and r keeps float32 accuracy for |t| < 1e4.
 PI = float(jnp.pi)
-TWO_PI_HI, TWO_PI_LO = 6.28125, 2 * PI - 6.28125
+TWO_PI_HI = 6.28125
+TWO_PI_LO = 2 * PI - 6.28125
 SINE_TAYLOR = (1, -1 / 6, 1 / 120, -1 / 5040, 1 / 362880, -1 / 39916800)  # (-1)^n / (2n+1)!
 
 
@@ -263,8 +281,9 @@ def sine_jvp(primals, tangents):
 
 
 def sinekan_basis(x: jax.Array, freq: jax.Array, phases: jax.Array) -> jax.Array:
-    """x (B, I), freq (G,), phases (I, G) -> sin(w_g x_i + p_ig), (B, I, G). The w_g x_i as a matmul:
-    as a broadcast, the frequencies' gradient was a reduction, slow on the CPU (docs/performance.md)."""
+    """x (B, I), freq (G,), phases (I, G) -> sin(w_g x_i + p_ig), (B, I, G). The w_g x_i as a
+    matmul: as a broadcast, the frequencies' gradient was a reduction, slow on the CPU
+    (docs/performance.md)."""
     theta = (x.reshape(-1, 1) @ freq[None]).reshape(*x.shape, -1)
     return sine(theta + phases)
 
@@ -281,7 +300,8 @@ def init_layer(
     """As the SineKAN code: frequencies g in the first layer, g / (G+1) after (--freq-init g: g,
     low: g / (G+1) in all); amplitudes one draw per edge, N(0, 0.4^2) first, U(-1, 1) after, / g /
     fan_out (--amplitude-init fan-in: / g / sqrt(fan_in)); bias 1 / fan_out; both times scale."""
-    g, shape = jnp.arange(1, cfg.grid + 1, dtype=jnp.float32), (fan_in, fan_out, 1)
+    g = jnp.arange(1, cfg.grid + 1, dtype=jnp.float32)
+    shape = (fan_in, fan_out, 1)
     draw = (
         0.4 * jax.random.normal(key, shape)
         if first
@@ -339,7 +359,8 @@ def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: 
 
 def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
     """x (..., in) -> (..., out) through the three layers."""
-    lead, h = x.shape[:-1], x.reshape(-1, x.shape[-1])
+    lead = x.shape[:-1]
+    h = x.reshape(-1, x.shape[-1])
     for i in range(3):
         h = apply_layer(params[f"layer{i}"], h, cfg)
     return h.reshape(lead + h.shape[-1:])
@@ -463,7 +484,8 @@ def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config, probe=None
     log-std: the loss's gradient with respect to it is the gradient at the distribution."""
     mean, std = policy_mean_std(params["actor"], batch.obs, cfg)
     if probe is not None:
-        mean, std = mean + probe["mean"], std * jnp.exp(probe["log_std"])
+        mean = mean + probe["mean"]
+        std = std * jnp.exp(probe["log_std"])
     # how far the policy itself has moved from the rollout's, whatever RPO's z adds below
     kl_unperturbed = approx_kl(gaussian_log_prob(batch.action, mean, std), batch.logp_old)
     if cfg.perturb == "update":
@@ -512,7 +534,8 @@ def adamw_update(grads, state: AdamState, params, learning_rates, decay_mask, cf
     nu = jax.tree_util.tree_map(
         lambda v, g: cfg.adam_b2 * v + (1 - cfg.adam_b2) * g * g, state.nu, grads
     )
-    mu_correction, nu_correction = 1 - cfg.adam_b1**count, 1 - cfg.adam_b2**count
+    mu_correction = 1 - cfg.adam_b1**count
+    nu_correction = 1 - cfg.adam_b2**count
 
     def step(p, m, v, lr, decay):
         update = (m / mu_correction) / (jnp.sqrt(v / nu_correction) + cfg.adam_eps)
@@ -715,7 +738,8 @@ def make_train(cfg: Config) -> Trainer:
         runner, traj = jax.lax.scan(
             env_step, runner, jax.random.split(rollout_key, cfg.unroll_length)
         )
-        out, done = traj.out, traj.out.terminated | traj.out.truncated
+        out = traj.out
+        done = out.terminated | out.truncated
         stats = runner.obs_stats  # the rollout's statistics, so logp_old stays exact
         obs = common.normalize_obs(stats, traj.obs)
         final_obs = common.normalize_obs(stats, out.final_obs)

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -172,7 +173,7 @@ class Config:
     )
     head_scale: float = _flag(1.0, "the actor's output layer times this at init (0.01: ~0 actions)")
 
-    def resolved(self) -> "Config":
+    def resolved(self) -> Config:
         """Fill the per-task defaults that were left unset."""
         defaults = TASK_DEFAULTS.get(self.task, TASK_DEFAULTS["walk"])
         filled = {k: v for k, v in defaults.items() if getattr(self, k) is None}
@@ -188,6 +189,18 @@ class Config:
 
 
 # === Network: TruKAN (truncated power basis KAN) =============================================
+# The contract: the names the RPO core and common.py call in this section. To bring your own
+# network, replace the section and define these:
+# - model_name(cfg) -> str: the name runs, tables and checkpoints carry;
+# - KNOT_LEAVES: names of parameter leaves that are positions, not weights (no weight decay,
+#   not counted for the width);
+# - param_lr_scale(name, cfg) -> float: the learning-rate multiplier of a leaf so named;
+# - validate_network(cfg): ValueError, one sentence, for network flags that cannot run;
+# - init_network(key, in_size, out_size, hidden, cfg) -> a dict of arrays: the actor
+#   (out_size = 2 x actions: the mean's and the std's raw outputs) or the critic (1);
+# - apply_network(params, x, cfg): (..., in_size) -> (..., out_size);
+# - edge_functions(layer, x, cfg) -> {"inputs", "phi", ["knots", "initial_knots"]} (optional:
+#   a KAN's univariate edges, which edges.png draws).
 
 
 def model_name(cfg: Config) -> str:
@@ -292,7 +305,8 @@ def bounded_inputs(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
 def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
     """y_o = sum_i phi_io(x_i) + b_o, one contraction over (input, basis)."""
     x = bounded_inputs(layer, x, cfg)
-    knots, k = layer_knots(layer, cfg), cfg.order
+    knots = layer_knots(layer, cfg)
+    k = cfg.order
     if knots.ndim == 2:  # shared knots: one (B, (k+1+K) I) @ ((k+1+K) I, O) matmul
         coef = layer["coef"].transpose(2, 0, 1).reshape(-1, layer["coef"].shape[1])
         return shared_basis_by_term(x, knots, k).reshape(x.shape[0], -1) @ coef + layer["bias"]
@@ -306,7 +320,8 @@ def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
 
 def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
     """For edges.png: the inputs the edges see, the knots, and phi: a grid (G, I) -> (G, I, O)."""
-    u, knots = bounded_inputs(layer, x, cfg), layer_knots(layer, cfg)
+    u = bounded_inputs(layer, x, cfg)
+    knots = layer_knots(layer, cfg)
     spec = "gif,iof->gio" if knots.ndim == 2 else "giof,iof->gio"
     return {
         "inputs": u,
@@ -317,7 +332,8 @@ def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
 
 
 def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: Config) -> dict:
-    sizes, keys = [in_size, hidden, hidden, out_size], jax.random.split(key, 3)
+    sizes = [in_size, hidden, hidden, out_size]
+    keys = jax.random.split(key, 3)
     norm = [cfg.norm == "layernorm"] + [cfg.norm in ("layernorm", "layernorm-hidden")] * 2
     scales = [1.0, 1.0, cfg.head_scale if out_size > 1 else 1.0]  # the actor: several outputs
     return {
@@ -328,7 +344,8 @@ def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: 
 
 def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
     """x (..., in) -> (..., out) through the three layers."""
-    lead, h = x.shape[:-1], x.reshape(-1, x.shape[-1])
+    lead = x.shape[:-1]
+    h = x.reshape(-1, x.shape[-1])
     for i in range(3):
         h = apply_layer(params[f"layer{i}"], h, cfg)
     return h.reshape(lead + h.shape[-1:])
@@ -452,7 +469,8 @@ def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config, probe=None
     log-std: the loss's gradient with respect to it is the gradient at the distribution."""
     mean, std = policy_mean_std(params["actor"], batch.obs, cfg)
     if probe is not None:
-        mean, std = mean + probe["mean"], std * jnp.exp(probe["log_std"])
+        mean = mean + probe["mean"]
+        std = std * jnp.exp(probe["log_std"])
     # how far the policy itself has moved from the rollout's, whatever RPO's z adds below
     kl_unperturbed = approx_kl(gaussian_log_prob(batch.action, mean, std), batch.logp_old)
     if cfg.perturb == "update":
@@ -501,7 +519,8 @@ def adamw_update(grads, state: AdamState, params, learning_rates, decay_mask, cf
     nu = jax.tree_util.tree_map(
         lambda v, g: cfg.adam_b2 * v + (1 - cfg.adam_b2) * g * g, state.nu, grads
     )
-    mu_correction, nu_correction = 1 - cfg.adam_b1**count, 1 - cfg.adam_b2**count
+    mu_correction = 1 - cfg.adam_b1**count
+    nu_correction = 1 - cfg.adam_b2**count
 
     def step(p, m, v, lr, decay):
         update = (m / mu_correction) / (jnp.sqrt(v / nu_correction) + cfg.adam_eps)
@@ -704,7 +723,8 @@ def make_train(cfg: Config) -> Trainer:
         runner, traj = jax.lax.scan(
             env_step, runner, jax.random.split(rollout_key, cfg.unroll_length)
         )
-        out, done = traj.out, traj.out.terminated | traj.out.truncated
+        out = traj.out
+        done = out.terminated | out.truncated
         stats = runner.obs_stats  # the rollout's statistics, so logp_old stays exact
         obs = common.normalize_obs(stats, traj.obs)
         final_obs = common.normalize_obs(stats, out.final_obs)

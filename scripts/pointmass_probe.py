@@ -23,7 +23,6 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import analyze  # noqa: E402
@@ -159,7 +158,7 @@ if __name__ == "__main__":
         try:
             starts(args)
         except common.CLI_ERRORS as err:  # not a run directory, or no checkpoint in it
-            raise SystemExit(common.report_error(err))
+            raise SystemExit(common.report_error(err)) from err
     else:
         print("error: usage: pointmass_probe.py fit | starts RUN_DIR ...", file=sys.stderr)
         raise SystemExit(2)

@@ -10,7 +10,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
 from ablation_table import seed_curves_of
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
         codes = list(pool.map(lambda cell: train_cell(*cell), cells))
-    failed = [str(run_dir) for (run_dir, _), code in zip(cells, codes) if code]
+    failed = [str(run_dir) for (run_dir, _), code in zip(cells, codes, strict=True) if code]
     if failed:
         print(f"error: {len(failed)} cell(s) failed: {', '.join(failed)}", file=sys.stderr)
         return 1

@@ -29,7 +29,7 @@ def main() -> None:
     frames = read_frames(args.video)
     picks = [0, len(frames) // 2, len(frames) - 1]
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
-    for ax, i in zip(axes, picks):
+    for ax, i in zip(axes, picks, strict=False):
         ax.imshow(frames[i])
         ax.set_title(f"frame {i}", fontsize=9)
         ax.axis("off")

@@ -17,13 +17,15 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(CACHE))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 # The suite compiles many small MJX programs and runs each briefly: LLVM's cheap pipeline
 # compiles them about a quarter faster (measured on the 2-core CPU, beside a training run that
-# shared it: 488 s -> 360 s for the four end-to-end tests). Float semantics are unchanged (no fast-math either way); the subprocess
+# shared it: 488 s -> 360 s for the four end-to-end tests). Float semantics are unchanged
+# (no fast-math either way); the subprocess
 # tests inherit the flags, so both sides of each comparison compile alike.
 FAST_COMPILE = "--xla_llvm_disable_expensive_passes=true --xla_backend_optimization_level=0"
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
 
 import contextlib  # noqa: E402
 import io  # noqa: E402
+import json  # noqa: E402
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -140,12 +142,15 @@ def cartpole():
 LONGEST_FIRST = [
     "test_sharding",
     "test_resilience",
+    "test_core",
     "test_trukan",
     "test_baselines",
     "test_common",
     "trukan_run",
+    "test_analyze",
     "test_edges",
     "test_bench",
+    "test_brax_ppo",
 ]
 
 
@@ -159,3 +164,14 @@ def pytest_collection_modifyitems(items):
         item.add_marker(pytest.mark.xdist_group(xdist_group(item)))
     order = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: order.get(xdist_group(item), len(order)))
+
+
+def fake_run(path, model, seed, offset):
+    """A run directory of five evals, 1M steps apart, returning offset + 10 x the eval's index."""
+    path.mkdir()
+    (path / "config.json").write_text(json.dumps({"task": "walk", "model": model, "seed": seed}))
+    for step in range(1, 6):
+        common.append_metrics(
+            path,
+            {"seed": seed, "env_steps": step * 1_000_000, "eval_return_mean": offset + 10.0 * step},
+        )

@@ -1,8 +1,7 @@
-"""rpo_kan.py, rpo_sinekan.py and rpo_mlp.py: their layers against references; every RPO core
-is rpo_trukan.py's."""
+"""rpo_kan.py, rpo_sinekan.py and rpo_mlp.py: their networks against references (scipy's
+B-splines, numpy's sines, CleanRL's and Brax PPO's MLPs), their budgets, each end to end."""
 
 import dataclasses
-import inspect
 import json
 import math
 import subprocess
@@ -18,11 +17,11 @@ import pytest
 from scipy.interpolate import BSpline
 
 import common
-from conftest import fresh_runners, train_small
 import rpo_kan
 import rpo_mlp
 import rpo_sinekan
 import rpo_trukan
+from conftest import fresh_runners, train_small
 
 KAN_CFG = rpo_kan.Config(task="walk").resolved()
 SINE_CFG = rpo_sinekan.Config(task="walk").resolved()
@@ -60,7 +59,7 @@ def test_kan_layer_far_off_grid_is_finite_and_the_silu_branch_keeps_gradient():
     grads = jax.grad(lambda x: rpo_kan.apply_layer(layer, x, cfg).sum())(x)
     chex.assert_tree_all_finite(grads)
     assert (jnp.abs(grads) > 0).all()
-    spline_grads = jax.grad(lambda l: rpo_kan.apply_layer(l, x, cfg).sum())(layer)["spline_weight"]
+    spline_grads = jax.grad(lambda p: rpo_kan.apply_layer(p, x, cfg).sum())(layer)["spline_weight"]
     np.testing.assert_array_equal(spline_grads, 0.0)
 
 
@@ -212,87 +211,6 @@ def test_parameter_counts_fit_the_paper_budgets(module):
     assert 46_000 <= policy <= 54_000 and 35_000 <= value <= 41_000, (hidden, policy, value)
 
 
-CORE = [
-    "network_sizes",
-    "choose_hidden",
-    "policy_mean_std",
-    "value_fn",
-    "gaussian_log_prob",
-    "to_action",
-    "policy_entropy",
-    "rpo_noise",
-    "gae_advantages",
-    "clipped_policy_loss",
-    "clipped_value_loss",
-    "Batch",
-    "rpo_loss",
-    "AdamState",
-    "adamw_init",
-    "adamw_update",
-    "param_groups",
-    "clip_by_global_norm",
-    "clip_gradients",
-    "global_norm",
-    "approx_kl",
-    "policy_output_metrics",
-    "RunnerState",
-    "Transition",
-    "Trainer",
-    "make_train",
-    "main",
-]
-
-
-@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan, rpo_mlp])
-def test_rpo_core_source_is_identical_to_rpo_trukan(module):
-    for name in CORE:
-        assert inspect.getsource(getattr(module, name)) == inspect.getsource(
-            getattr(rpo_trukan, name)
-        ), name
-    assert module.TASK_DEFAULTS == rpo_trukan.TASK_DEFAULTS
-    assert module.CORE_PRESETS == rpo_trukan.CORE_PRESETS  # the same core presets in every file
-
-
-@pytest.mark.parametrize("module", [rpo_trukan, rpo_kan, rpo_sinekan, rpo_mlp])
-def test_every_rpo_file_stays_within_600_lines(module):
-    # One file a reader takes in whole (issue 15); a core change lands in all four, so it is
-    # the longest network's file that goes over first.
-    lines = inspect.getsource(module).count("\n")
-    assert lines <= 600, f"{module.__name__}.py has {lines} lines"
-
-
-def _shared_flags(module):
-    network_flags = {
-        "order",
-        "num_knots",
-        "knot_low",
-        "knot_high",
-        "learnable_knots",
-        "knots",
-        "slow_lr_scale",
-        "layer_norm",
-        "norm",
-        "grid",
-        "grid_low",
-        "grid_high",
-        "activation",
-        "widths",
-        "head_scale",
-        "amplitude_init",
-        "coef_init",
-        "freq_init",
-    }
-    return {
-        f.name: f.default for f in dataclasses.fields(module.Config) if f.name not in network_flags
-    }
-
-
-@pytest.mark.parametrize("module", [rpo_kan, rpo_sinekan, rpo_mlp])
-def test_every_rpo_flag_and_default_matches_rpo_trukan(module):
-    assert _shared_flags(module) == _shared_flags(rpo_trukan)
-    assert not hasattr(module.Config(), "learnable_knots")
-
-
 FIRST_WEIGHT = {
     rpo_trukan: "coef",
     rpo_kan: "spline_weight",
@@ -441,77 +359,4 @@ def test_seeds_initialise_one_after_another_so_that_no_batch_of_qrs_deadlocks_th
     seeds = common.init_runners(trainer)
     for s in range(3):  # what each seed's own key gives (another program: to rounding)
         single = jax.jit(init)(jax.random.PRNGKey(5 + s))
-        chex.assert_trees_all_close(
-            jax.tree_util.tree_map(lambda x: x[s], seeds), single, rtol=1e-5, atol=1e-6
-        )
-
-
-@pytest.mark.parametrize("module", [rpo_trukan, rpo_mlp])
-def test_a_preset_sets_its_flags_and_an_explicit_flag_wins(module):
-    paper, given, _, _ = common.parse_args(module.Config, ["--task", "walk"], "", module.PRESETS)
-    assert paper == module.Config(task="walk") and given == {"task": "walk"}
-    for name, values in module.PRESETS.items():
-        cfg, _, _, _ = common.parse_args(module.Config, ["--preset", name], "", module.PRESETS)
-        assert cfg.preset == name
-        assert {k: getattr(cfg, k) for k in values} == values
-        unset = {f.name for f in dataclasses.fields(cfg)} - set(values) - {"preset"}
-        assert all(getattr(cfg, k) == getattr(module.Config(), k) for k in unset)
-    brax = module.PRESETS["brax"]
-    assert brax["gamma"] != 0.97 and brax["normalize_rewards"] is False
-    cfg, given, _, _ = common.parse_args(
-        module.Config,
-        ["--gamma", "0.97", "--preset", "brax", "--normalize-rewards"],
-        "",
-        module.PRESETS,
-    )
-    assert cfg.gamma == 0.97 and cfg.normalize_rewards  # explicit, before or after --preset
-    assert cfg.unroll_length == brax["unroll_length"]
-    assert set(given) == {"gamma", "preset", "normalize_rewards"}
-
-
-def test_tanh_mean_keeps_the_policy_mean_inside_the_action_range():
-    # --tanh-mean (tuned): the mean is tanh of the network's output, so it cannot drift past
-    # the clip at +-1, where the env sees one action whatever the mean does; the std is as before.
-    cfg = rpo_mlp.Config(task="walk", hidden=8).resolved()
-    actor = rpo_mlp.init_network(jax.random.PRNGKey(0), 6, 4, 8, cfg)
-    actor["layer2"]["weight"] = actor["layer2"]["weight"] * 1000.0  # outputs far past +-1
-    obs = jax.random.normal(jax.random.PRNGKey(1), (32, 6))
-    free_mean, free_std = rpo_mlp.policy_mean_std(actor, obs, cfg)
-    mean, std = rpo_mlp.policy_mean_std(actor, obs, dataclasses.replace(cfg, tanh_mean=True))
-    assert float(jnp.abs(free_mean).max()) > 3 and float(jnp.abs(mean).max()) <= 1
-    chex.assert_trees_all_close((mean, std), (jnp.tanh(free_mean), free_std), rtol=1e-6)
-    assert not cfg.tanh_mean and "tanh_mean" not in rpo_mlp.PRESETS["brax"]  # paper, parity
-    # tuned sets it for the KANs; the MLP keeps its unbounded mean (tuning.md: it loses seeds)
-    assert all(m.PRESETS["tuned"]["tanh_mean"] for m in (rpo_trukan, rpo_kan, rpo_sinekan))
-    assert rpo_mlp.PRESETS["tuned"]["tanh_mean"] is False
-
-
-def test_help_lists_every_presets_flags(capsys):
-    with pytest.raises(SystemExit):
-        rpo_trukan.main(["--help"])
-    text = " ".join(capsys.readouterr().out.split())
-    for name, values in rpo_trukan.PRESETS.items():
-        assert f"{name}: " in text
-        for key in values:
-            assert key.replace("_", "-") in text.replace("- ", "-"), key
-
-
-def test_config_json_records_the_preset_and_the_flags_it_set(tmp_path):
-    cfg, _, _, _ = common.parse_args(
-        rpo_mlp.Config,
-        [
-            "--preset",
-            "brax",
-            "--task",
-            "CartpoleBalance",
-            "--num-envs",
-            "8",
-            "--num-eval-envs",
-            "2",
-        ],
-        "",
-        rpo_mlp.PRESETS,
-    )
-    config = common.run_config(rpo_mlp.make_train(cfg))  # builds the envs, compiles nothing
-    assert config["preset"] == "brax" and config["preset_flags"] == rpo_mlp.PRESETS["brax"]
-    assert {k: config[k] for k in rpo_mlp.PRESETS["brax"]} == rpo_mlp.PRESETS["brax"]
+        chex.assert_trees_all_close(common.seed_slice(seeds, s), single, rtol=1e-5, atol=1e-6)

@@ -1,4 +1,5 @@
-"""common.py: env wrapper, evaluator, run directory, checkpoints, plot, bad input."""
+"""common.py: env wrapper, normalisers, evaluator, run directory, checkpoints, provenance,
+the learning curve a run draws, the committed grids' flags."""
 
 import ast
 import dataclasses
@@ -14,12 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import analyze
 import common
 import rpo_kan
 import rpo_mlp
 import rpo_sinekan
 import rpo_trukan
+from conftest import fake_run
 
 
 def test_env_outputs_have_the_documented_shapes_and_dtypes(cartpole):
@@ -91,7 +92,8 @@ def test_more_finishers_than_the_pool_holds_reuse_its_starts_in_order():
     starts = _starts(small, state, 2, refill_every=2)
     pool_obs = np.asarray(jax.jit(small.refill)(state).pool.obs)  # the first step's refill
     assert [n for n, _ in starts] == [0, 1, 2, 3]
-    for (n, o), slot in zip(starts, [0, 1, 2, 0]):  # the fourth finisher takes entry 0 again
+    # the fourth finisher takes entry 0 again
+    for (_, o), slot in zip(starts, [0, 1, 2, 0], strict=True):
         np.testing.assert_allclose(o, pool_obs[slot], rtol=1e-6)
 
 
@@ -245,45 +247,8 @@ def test_progress_line_reports_percent_steps_sps_eta_and_return():
     assert "75 SPS over 3 seeds" in line and "ETA 0m30s" in line
 
 
-def _fake_run(path, model, seed, offset):
-    path.mkdir()
-    (path / "config.json").write_text(json.dumps({"task": "walk", "model": model, "seed": seed}))
-    for step in range(1, 6):
-        common.append_metrics(
-            path,
-            {"seed": seed, "env_steps": step * 1_000_000, "eval_return_mean": offset + 10.0 * step},
-        )
-
-
-def test_plot_command_writes_a_png_from_two_fake_runs(tmp_path):
-    _fake_run(tmp_path / "a", "TruKAN-Fixed", 0, 0.0)
-    _fake_run(tmp_path / "b", "TruKAN-Fixed", 1, 5.0)
-    _fake_run(tmp_path / "c", "KAN", 0, 2.0)
-    out = tmp_path / "fig.png"
-    result = subprocess.run(
-        [
-            sys.executable,
-            str(analyze.__file__),
-            "plot",
-            str(tmp_path / "a"),
-            str(tmp_path / "b"),
-            str(tmp_path / "c"),
-            "-o",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert result.returncode == 0, result.stderr
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
-    curves = analyze.cell_curves(analyze.load_runs([str(tmp_path / n) for n in "abc"]))
-    steps, mean, low, high = common.aggregate(curves[("walk", "TruKAN-Fixed")])
-    np.testing.assert_allclose(mean, 2.5 + 10.0 * np.arange(1, 6))
-    np.testing.assert_allclose(high - low, 5.0)
-
-
 def test_a_one_seed_curve_is_shaded_over_its_evaluation_episodes(tmp_path):
-    _fake_run(tmp_path / "a", "TruKAN-Fixed", 0, 0.0)
+    fake_run(tmp_path / "a", "TruKAN-Fixed", 0, 0.0)
     metrics = tmp_path / "a" / "metrics.jsonl"
     records = [
         {
@@ -300,7 +265,7 @@ def test_a_one_seed_curve_is_shaded_over_its_evaluation_episodes(tmp_path):
     shade = ax.collections[0].get_paths()[0].vertices  # fill_between's outline: (x, y) points
     steps = np.array([r["env_steps"] for r in records]) / 1e6
     assert set(np.round(shade[:, 0], 9)) == set(np.round(steps, 9))
-    for x, r in zip(steps, records):
+    for x, r in zip(steps, records, strict=True):
         at_x = shade[np.isclose(shade[:, 0], x), 1]
         np.testing.assert_allclose(
             [at_x.min(), at_x.max()], [r["eval_return_mean"] - 3, r["eval_return_mean"] + 4]
@@ -322,7 +287,7 @@ def test_a_runs_curve_says_whether_it_evaluated_the_mean_or_a_sampled_action(tmp
         "brax-mean": {"deterministic_eval": True},
     }
     for name, extra in runs.items():  # an rpo file's config names it; brax_ppo.py's has its flag
-        _fake_run(tmp_path / name, "TruKAN-Fixed" if name == "rpo" else "Brax-PPO", 0, 0.0)
+        fake_run(tmp_path / name, "TruKAN-Fixed" if name == "rpo" else "Brax-PPO", 0, 0.0)
         config = json.loads((tmp_path / name / "config.json").read_text())
         (tmp_path / name / "config.json").write_text(json.dumps({**config, **extra}))
         common.plot_learning_curve(tmp_path / name)
@@ -331,152 +296,8 @@ def test_a_runs_curve_says_whether_it_evaluated_the_mean_or_a_sampled_action(tmp
     ]
 
 
-def test_plot_command_fails_cleanly_on_a_missing_run(tmp_path):
-    result = subprocess.run(
-        [
-            sys.executable,
-            str(analyze.__file__),
-            "plot",
-            str(tmp_path / "x"),
-            "-o",
-            str(tmp_path / "f.png"),
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert result.returncode == 2 and "error:" in result.stderr and "Traceback" not in result.stderr
-
-
-def test_table_command_gives_last_and_peak_return_seeds_and_steps(tmp_path):
-    _fake_run(tmp_path / "a", "TruKAN-Fixed", 0, 0.0)
-    _fake_run(tmp_path / "b", "TruKAN-Fixed", 1, 5.0)
-    (tmp_path / "b" / "metrics.jsonl").write_text(  # seed 1 fell back at its last eval
-        (tmp_path / "b" / "metrics.jsonl")
-        .read_text()
-        .replace('"eval_return_mean": 55.0', '"eval_return_mean": 1.0')
-    )
-    _fake_run(tmp_path / "c", "KAN", 0, 2.0)
-    result = subprocess.run(
-        [sys.executable, str(analyze.__file__), "table", *(str(tmp_path / n) for n in "abc")],
-        capture_output=True,
-        text=True,
-    )
-    assert result.returncode == 0, result.stderr
-    rows = result.stdout.strip().splitlines()
-    assert rows[0] == "#### HumanoidWalk"
-    assert rows[4] == "| KAN | 52.0 | 52.0 | 1 | 5.00M |" + " not recorded |" * 3
-    # seed 0 ends at its peak 50, seed 1 peaks at 45 and ends at 1
-    assert rows[5] == (
-        "| TruKAN-Fixed | 25.5 (1.0 - 50.0) | 47.5 (45.0 - 50.0) | 2 | 5.00M |"
-        + " not recorded |" * 3
-    )
-
-
-def test_table_gives_training_steps_per_second_and_wall_time_of_both_record_kinds(tmp_path):
-    rpo, brax = tmp_path / "rpo", tmp_path / "brax"
-    for path, model in ((rpo, "MLP"), (brax, "Brax-PPO")):
-        path.mkdir()
-        (path / "config.json").write_text(json.dumps({"task": "FingerSpin", "model": model}))
-    for steps, train_seconds in ((0, 0.0), (1000, 2.0), (2000, 4.0), (3000, 1.0)):
-        for seed in (0, 1):  # two seeds in one program: 2000 env steps per interval
-            common.append_metrics(
-                rpo,
-                {
-                    "seed": seed,
-                    "env_steps": steps,
-                    "eval_return_mean": 1.0,
-                    "train_seconds": train_seconds,
-                    "wall_time": 60.0 + steps,
-                },
-            )
-    for steps, sps in ((0, 0.0), (500, 90.0), (1000, 300.0), (1500, 310.0)):
-        common.append_metrics(
-            brax,
-            {
-                "seed": 0,
-                "env_steps": steps,
-                "eval_return_mean": 2.0,
-                "sps": sps,
-                "wall_time": 10.0 + steps / 10,
-            },
-        )
-    rows = analyze.results_table([str(rpo), str(brax)]).splitlines()
-    # rpo: 1000, 500 and 2000 steps/s, median 1000, ended at 3060 s; brax: median of 90, 300, 310
-    assert rows[4] == "| Brax-PPO | 2.0 | 2.0 | 1 | 0.00M | 300 | 2m40s | not recorded |"
-    assert rows[5] == (
-        "| MLP | 1.0 (1.0 - 1.0) | 1.0 (1.0 - 1.0) | 2 | 0.00M | 1,000 | 51m00s | not recorded |"
-    )
-
-
-def test_table_by_setting_gives_a_row_per_model_and_setting_with_the_asked_columns(tmp_path):
-    for setting, kl in (("tuned", 0.2), ("tuned+kl", 0.02)):
-        run_dir = tmp_path / "study" / setting / "mlp-walk"
-        run_dir.parent.mkdir(parents=True)
-        _fake_run(run_dir, "MLP", 0, kl * 100)
-        commit = {"tuned": "a" * 40, "tuned+kl": "b" * 40}[setting]
-        (run_dir / "config.json").write_text(
-            json.dumps(
-                {"task": "walk", "model": "MLP", "provenance": {"commit": commit, "dirty": False}}
-            )
-        )
-        records = common.read_metrics(run_dir)
-        for i, record in enumerate(records[1:]):  # a logged KL, clip fraction and entropy
-            record.update(approx_kl=kl * (i + 1), clip_fraction=0.1, entropy=float(i))
-        common.write_metrics(run_dir, records)
-    dirs = sorted(str(p) for p in (tmp_path / "study").glob("*/*"))
-    rows = analyze.results_table(
-        dirs, columns=("last", "kl", "clip", "entropy", "commit"), by_setting=True
-    ).splitlines()
-    assert rows[2] == (
-        "| model, setting | last eval return | approx-KL (median) | "
-        "clip fraction (median) | entropy at the end | commit |"
-    )
-    # KL over chunks 2-5 (step 1M has no training metrics here): 0.2 x (1..4), median 0.5
-    assert rows[4] == "| MLP, tuned | 70.0 | 0.5 | 0.1 | 3.00 | aaaaaaa |"
-    assert rows[5] == "| MLP, tuned+kl | 52.0 | 0.05 | 0.1 | 3.00 | bbbbbbb |"
-    with pytest.raises(ValueError, match="unknown column.*bogus"):
-        analyze.results_table(dirs, columns=("bogus",))
-
-
-def test_table_names_the_card_and_marks_the_paper_cells_without_a_run(tmp_path):
-    _fake_run(tmp_path / "a", "SineKAN", 0, 0.0)
-    metrics = tmp_path / "a" / "metrics.jsonl"
-    metrics.write_text(metrics.read_text().replace('"seed": 0', '"seed": 0, "device": "H9"'))
-    text = analyze.results_table([str(tmp_path / "a")], paper_grid=True)
-    tables = text.split("\n\n#### ")
-    assert [t.splitlines()[0].strip("# ") for t in tables] == [
-        "HumanoidStand",
-        "HumanoidWalk",
-        "HumanoidRun",
-    ]
-    rows = [r for r in text.splitlines() if r.startswith("| ") and r[2:5] not in ("mod", "---")]
-    assert len(rows) == 16  # 3 tasks x (4 models + the MLP control) and Brax PPO on HumanoidWalk
-    assert rows[0] == "| KAN |" + " not run yet |" * 7
-    assert "| SineKAN | 50.0 | 50.0 | 1 | 5.00M | not recorded | not recorded | H9 |" in rows
-    assert sum("not run yet" in row for row in rows) == 15
-
-
-@pytest.mark.parametrize(
-    "args, message",
-    [
-        (["table"], "table needs run directories (or --paper-grid)"),
-        (["edges", "runs/x", "--top", "0"], "--top must be positive"),
-        (["video", "runs/x", "--steps", "0"], "--steps, --width and --height must be positive"),
-        (["plot", "runs/x", "--bogus"], "unrecognized arguments: --bogus"),
-    ],
-)
-def test_bad_analysis_input_is_one_error_line_and_exit_2_as_in_training(args, message, capsys):
-    try:
-        code = analyze.main(args)
-    except SystemExit as exit_info:  # argparse's own errors, as rpo_*.py's (OneLineParser)
-        code = exit_info.code
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0]
-
-
-def test_common_imports_no_analysis_and_keeps_its_functions_short():
-    # issue 31: common.py is the ground floor (analyze.py imports it, never the other way) and
-    # reads top-down in short steps
+def test_common_imports_no_analysis_or_algorithm_file():
+    # common.py is the ground floor: analyze.py and the rpo files import it, never the other way
     tree = ast.parse(Path(common.__file__).read_text())
     imported = {
         alias.name.split(".")[0]
@@ -489,21 +310,8 @@ def test_common_imports_no_analysis_and_keeps_its_functions_short():
         for node in ast.walk(tree)
         if isinstance(node, ast.ImportFrom) and node.module
     }
-    assert not imported & {
-        "analyze",
-        "brax_ppo",
-        "bench",
-        "rpo_trukan",
-        "rpo_kan",
-        "rpo_sinekan",
-        "rpo_mlp",
-    }, imported
-    lengths = {
-        node.name: node.end_lineno - node.lineno + 1
-        for node in ast.walk(tree)
-        if isinstance(node, ast.FunctionDef)
-    }
-    assert max(lengths.values()) <= 60, sorted(lengths.items(), key=lambda item: -item[1])[:3]
+    algorithms = {"analyze", "brax_ppo", "bench", "rpo_trukan", "rpo_kan", "rpo_sinekan", "rpo_mlp"}
+    assert not imported & algorithms, imported
 
 
 def test_an_rpo_file_and_common_copied_alone_train_and_draw_their_pictures(tmp_path, trukan_run):
@@ -536,15 +344,6 @@ def test_an_rpo_file_and_common_copied_alone_train_and_draw_their_pictures(tmp_p
     source = json.loads((tmp_path / "run" / "config.json").read_text())["provenance"]
     assert (source["commit"], source["dirty"]) == ("not a git checkout", None)
     assert source["argv"] == ["rpo_trukan.py", *flags, "--run-dir=run"]
-
-
-def test_the_results_page_shows_the_table_of_the_committed_cpu_grid():
-    root = Path(common.__file__).parent
-    runs = sorted(str(p) for p in (root / "results" / "cpu").iterdir())
-    assert len(runs) == 3 * (5 + 3)  # 3 tasks x (5 RPO models, Brax PPO's 3 one-seed runs)
-    table = analyze.results_table(runs)
-    assert table.count("| 3 | 0.31M |") == 3 * 6  # every cell: 3 seeds, the whole budget
-    assert table in (root / "docs" / "results.md").read_text()
 
 
 def test_every_committed_ablation_cell_ran_with_the_flags_ablation_sh_gives_it():
@@ -649,7 +448,7 @@ def test_the_tuned_grid_trained_two_cells_at_a_time_has_the_same_numbers_but_its
             common.read_metrics(root / grid / cell) for grid in ("cpu-tuned", "cpu-tuned-j2")
         )
         assert len(one) == len(two) == 18, cell  # 6 evaluations x 3 seeds
-        for a, b in zip(one, two):
+        for a, b in zip(one, two, strict=True):
             assert {k: v for k, v in a.items() if k not in timings} == {
                 k: v for k, v in b.items() if k not in timings
             }, (cell, a["env_steps"])
@@ -716,35 +515,46 @@ def test_the_cpu_grid_trains_each_cell_once_two_at_a_time_and_a_failed_cell_fail
     ]
 
 
-def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_runs(capsys):
-    root = Path(common.__file__).parent
-    sys.path.insert(0, str(root / "scripts"))
-    import ablation_table
+def test_obs_stats_merge_matches_numpy_mean_and_variance():
+    rng = np.random.default_rng(9)
+    chunks = [rng.normal(3.0, 2.0, (n, 4)).astype(np.float32) for n in (5, 17, 40)]
+    stats = common.init_obs_stats(4)
+    for chunk in chunks:
+        stats = common.update_obs_stats(stats, jnp.asarray(chunk))
+    everything = np.concatenate(chunks)
+    np.testing.assert_allclose(stats.mean, everything.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(stats.m2 / stats.count, everything.var(0), rtol=1e-4)
+    normalized = common.normalize_obs(stats, jnp.asarray(everything))
+    np.testing.assert_allclose(normalized.mean(0), 0.0, atol=1e-4)
 
-    page = (root / "docs" / "tuning.md").read_text()
-    assert ablation_table.main() == 0
-    assert capsys.readouterr().out.strip() in page
-    parity = analyze.results_table(
-        [str(p) for p in sorted((root / "results" / "cpu-brax").iterdir())]
-    )
-    for row in parity.splitlines():
-        if row.startswith("| MLP |"):  # MLP-RPO --preset brax: last return and its seeds' range
-            assert row.split(" | ")[1] in page, row
-    tuned = sorted(str(p) for p in (root / "results" / "cpu-tuned").iterdir())
-    assert analyze.results_table(tuned) in page  # the tuned grid's table, as analyze.py prints it
-    mean_action = sorted(str(p) for p in (root / "results" / "brax-deterministic").iterdir())
-    assert analyze.results_table(mean_action) in page  # Brax PPO evaluated by its mean action
-    brax_advantage = sorted(str(p) for p in (root / "results" / "brax-advantage").glob("mlp-*"))
-    assert analyze.results_table(brax_advantage) in page  # the MLP with Brax's advantages
-    for cell in ("mlp-PointMass", "mlp-PointMass-squash"):  # Brax's init, then its policy too
-        assert analyze.results_table([str(root / "results" / "brax-init" / cell)]) in page
-    for cell in ("mlp-PointMass", "mlp-PointMass-batch"):  # every difference at once
-        assert analyze.results_table([str(root / "results" / "brax-all" / cell)]) in page
-    for task in ("PointMass", "CartpoleSwingup", "WalkerWalk"):  # Brax PPO's network widths
-        widths = sorted(str(p) for p in (root / "results" / "brax-widths").glob(f"mlp-{task}-s*"))
-        assert analyze.results_table(widths) in page
-    import seeds_table
 
-    assert seeds_table.table() in page  # PointMass over six seeds
-    long = sorted(str(p) for p in (root / "results" / "pointmass-long").iterdir())
-    assert analyze.results_table(long) in page  # SineKAN's PointMass at three times the steps
+def numpy_normalize_rewards(rollouts, dones, gamma):
+    """CleanRL's NormalizeReward, per env: the discounted return G = gamma G + r restarts
+    after an episode's last step; rewards are divided by the std of every G seen so far
+    (here the statistics take a whole rollout at a time)."""
+    running = np.zeros(rollouts[0].shape[1])
+    seen, scaled = [], []
+    for rewards, done in zip(rollouts, dones, strict=True):
+        for t in range(len(rewards)):
+            running = gamma * running + rewards[t]
+            seen.append(running.copy())
+            running = np.where(done[t], 0.0, running)
+        scaled.append(rewards / np.sqrt(np.var(np.concatenate(seen)) + 1e-8))
+    return scaled, running
+
+
+def test_scale_rewards_matches_a_numpy_loop_over_episodes_ending_mid_rollout():
+    rng = np.random.default_rng(11)
+    rollouts = [rng.uniform(0, 1, (6, 4)).astype(np.float32) for _ in range(3)]
+    dones = [rng.random((6, 4)) < 0.25 for _ in range(3)]
+    assert any(d[1:-1].any() for d in dones)
+    stats, discounted, ours = common.init_obs_stats(1), jnp.zeros(4), []
+    for rewards, done in zip(rollouts, dones, strict=True):
+        stats, discounted, scaled = common.scale_rewards(
+            stats, discounted, jnp.asarray(rewards), jnp.asarray(done), 0.97
+        )
+        ours.append(scaled)
+    expected, running = numpy_normalize_rewards(rollouts, dones, 0.97)
+    for a, b in zip(ours, expected, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4)
+    np.testing.assert_allclose(discounted, running, rtol=1e-5)

@@ -17,7 +17,6 @@ import pytest
 import common
 import rpo_kan
 import rpo_trukan as R
-
 from conftest import SMALL, free_port, fresh_runners
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -117,7 +117,7 @@ def test_the_console_counts_env_steps_per_seed_as_the_header_and_the_last_line(t
     assert any("= 8,192 steps per seed" in line for line in lines)  # the header
     progress = [line for line in lines if line.startswith("[")]
     assert [line.split("]")[0] for line in progress] == ["[  0.0%", "[ 50.0%", "[100.0%"]
-    for line, step in zip(progress, (0, 4096, 8192)):
+    for line, step in zip(progress, (0, 4096, 8192), strict=True):
         assert f"steps {step:>12,} per seed" in line and "SPS over 3 seeds" in line, line
     assert "-> " in lines[-2] and "at step 8,192 (mean over seeds)" in lines[-2]
 
