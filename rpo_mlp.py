@@ -108,6 +108,9 @@ class Config:
         "multiply rewards by this before GAE (Brax PPO's "
         "reward_scaling; --normalize-rewards divides it out again)",
     )
+    normalize_advantages: bool = _flag(
+        True, "standardise the advantages in each minibatch (CleanRL, Brax PPO)"
+    )
     clip_eps: float = _flag(0.2, "PPO ratio clip and value clip")
     clip_value: bool = _flag(
         True,
@@ -143,8 +146,15 @@ class Config:
         1.0, "the actor's learning rate is --learning-rate x this (the critic's is --learning-rate)"
     )
     tanh_mean: bool = _flag(False, "policy mean = tanh(network output), in the action range")
-    min_std: float = _flag(1e-3, "policy std = min_std + (max_std - min_std) sigmoid(raw)")
+    min_std: float = _flag(1e-3, "lower bound of the policy std")
     max_std: float = _flag(1.0, "upper bound of the policy std (actions live in [-1, 1])")
+    std_param: str = _flag(
+        "sigmoid",
+        "policy std from the network's raw output: min_std + (max_std - min_std) sigmoid(raw) "
+        "(bounded; its gradient vanishes at the bounds) or min_std + softplus(raw) (no upper "
+        "bound, as Brax PPO's)",
+        choices=("sigmoid", "softplus"),
+    )
     squash: str = _flag(
         "clip",
         "a Gaussian sample u as the action: clip(u, -1, 1) (CleanRL) or "
@@ -297,6 +307,8 @@ def policy_mean_std(actor: dict, obs: jax.Array, cfg: Config) -> tuple[jax.Array
     # entropy bonus pays for it (unbounded: mean log-std ~12 after 27M HumanoidWalk steps).
     mean, raw_std = jnp.split(apply_network(actor, obs, cfg), 2, axis=-1)
     mean = jnp.tanh(mean) if cfg.tanh_mean else mean  # past the clip a mean moves no action
+    if cfg.std_param == "softplus":
+        return mean, cfg.min_std + jax.nn.softplus(raw_std)
     return mean, cfg.min_std + (cfg.max_std - cfg.min_std) * jax.nn.sigmoid(raw_std)
 
 
@@ -394,7 +406,9 @@ def rpo_loss(params: dict, batch: Batch, key: jax.Array, cfg: Config, probe=None
     if cfg.perturb == "update":
         mean = mean + rpo_noise(key, mean.shape, cfg.zeta)
     logp = gaussian_log_prob(batch.action, mean, std)
-    advantage = (batch.advantage - batch.advantage.mean()) / (batch.advantage.std() + 1e-8)
+    advantage = batch.advantage
+    if cfg.normalize_advantages:
+        advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
     pg_loss, kl, clip_fraction = clipped_policy_loss(logp, batch.logp_old, advantage, cfg.clip_eps)
     value = value_fn(params["critic"], batch.obs, cfg)
     v_loss = (

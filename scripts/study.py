@@ -1,4 +1,4 @@
-"""Train the cells of a study: settings (flags on top of the CPU grid's size) x models x tasks.
+"""Train the cells of a study: settings (flags on top of a size) x models x tasks.
 
     python scripts/study.py trust-region                   # every setting, model and task
     python scripts/study.py trust-region tuned+kl0.03 --models mlp --tasks WalkerWalk
@@ -9,8 +9,9 @@
 Each cell is results/STUDY/SETTING/MODEL-TASK[-sN] (config.json, metrics.jsonl; its
 checkpoint is not committed). A finished cell is skipped, an unfinished one resumed from its
 checkpoint, so a study stopped at any point is continued by running the same command. A cell
-is one program of 3 seeds at the grid's size: 64 envs, 307,200 steps, 16 eval episodes every
-61,440 steps. Its table: python analyze.py table --by setting results/STUDY/*/*
+is one program of 3 seeds and 307,200 steps, by default at the CPU grid's size (64 envs, 16
+eval episodes every 61,440 steps). Its table:
+python analyze.py table --by-setting results/STUDY/*/*
 """
 
 from __future__ import annotations
@@ -22,12 +23,12 @@ import shlex
 import subprocess
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 ROOT = Path(__file__).resolve().parents[1]
+# The CPU grid's size: 3 seeds in one program, 64 envs, 16 eval episodes every 61,440 steps.
+GRID_SIZE = "--num-seeds 3 --num-envs 64 --num-eval-envs 16 --eval-every 61440"
 TOTAL_STEPS = 307_200
-GRID_SIZE = (
-    f"--num-seeds 3 --num-envs 64 --num-eval-envs 16 --total-steps {TOTAL_STEPS} --eval-every 61440"
-)
 TASKS = ("PointMass", "CartpoleSwingup", "WalkerWalk")
 MODELS = {
     "trukan-fixed": "rpo_trukan.py",
@@ -37,19 +38,44 @@ MODELS = {
     "mlp": "rpo_mlp.py",
 }
 
-# Each study: {setting: flags}, every setting one change from its first (the reference).
+
+class Study(NamedTuple):
+    settings: dict[str, str]  # setting -> its flags; the first is the reference
+    models: tuple[str, ...] = ("trukan-fixed", "mlp")
+    tasks: tuple[str, ...] = TASKS
+    size: str = GRID_SIZE
+
+
 STUDIES = {
     # PPO's trust region at the tuned schedule (16 passes over 1,920 samples at lr 1e-3)
-    "trust-region": {
-        "tuned": "--preset tuned",
-        "tuned+kl0.03": "--preset tuned --target-kl 0.03",
-        "tuned+kl0.05": "--preset tuned --target-kl 0.05",
-        # 4x the data per batch, 4 passes over it: each sample fitted 4 times, not 16, in
-        # minibatches of the same 960 samples (so 4x fewer AdamW steps per env step)
-        "tuned+batch4x": "--preset tuned --unroll-length 120 --update-epochs 4 --num-minibatches 8",
-        "tuned+clip-each0.5": "--preset tuned --max-grad-norm 0.5 --clip-grads per-network",
-        "tuned+policy-lr0.3": "--preset tuned --policy-lr-scale 0.3",
-    },
+    "trust-region": Study(
+        {
+            "tuned": "--preset tuned",
+            "tuned+kl0.03": "--preset tuned --target-kl 0.03",
+            # 4x the data per batch, 4 passes over it: each sample fitted 4 times, not 16, in
+            # minibatches of the same 960 samples (so 4x fewer AdamW steps per env step)
+            "tuned+batch4x": "--preset tuned --unroll-length 120 --update-epochs 4 "
+            "--num-minibatches 8",
+            "tuned+clip-each0.5": "--preset tuned --max-grad-norm 0.5 --clip-grads per-network",
+            "tuned+policy-lr0.3": "--preset tuned --policy-lr-scale 0.3",
+        }
+    ),
+    # What drives the humanoid's policy std up, from the humanoid defaults (the paper's
+    # preset; a deterministic reset, so two eval episodes are as good as 128)
+    "humanoid-std": Study(
+        {
+            "paper": "--preset paper",
+            "paper+update": "--perturb update",  # RPO's z in the loss, not in the rollout
+            "paper+zeta0": "--zeta 0",  # no perturbation: PPO
+            "paper+squash": "--squash tanh",  # Brax PPO's tanh-squashed Gaussian
+            "paper+ent0": "--ent-coef 0",  # no entropy bonus
+            "paper+raw-adv": "--no-normalize-advantages",
+            "paper+softplus": "--std-param softplus",  # no upper bound, no saturation
+        },
+        models=("trukan-fixed",),
+        tasks=("walk",),
+        size="--num-seeds 3 --num-envs 64 --num-eval-envs 2 --eval-every 61440",
+    ),
 }
 
 
@@ -59,18 +85,11 @@ def cell_command(
     """(the cell's directory, the command that trains it from scratch)."""
     name = f"{model}-{task}" + (f"-s{first_seed}" if first_seed else "")
     run_dir = results / study / setting / name
-    command = [
-        sys.executable,
-        *shlex.split(MODELS[model]),
-        "--task",
-        task,
-        *shlex.split(GRID_SIZE),
-        "--seed",
-        str(first_seed),
-        *shlex.split(STUDIES[study][setting]),
-        "--run-dir",
-        str(run_dir),
-    ]
+    size = STUDIES[study].size
+    flags = STUDIES[study].settings[setting]
+    command = [sys.executable, *shlex.split(MODELS[model]), "--task", task, *shlex.split(size)]
+    command += ["--total-steps", str(TOTAL_STEPS), "--seed", str(first_seed), *shlex.split(flags)]
+    command += ["--run-dir", str(run_dir)]
     return run_dir, command
 
 
@@ -108,9 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("study", choices=sorted(STUDIES))
     parser.add_argument("settings", nargs="*", help="default: every setting of the study")
     parser.add_argument(
-        "--models", nargs="+", default=["trukan-fixed", "mlp"], choices=sorted(MODELS)
+        "--models", nargs="+", choices=sorted(MODELS), help="default: the study's models"
     )
-    parser.add_argument("--tasks", nargs="+", default=list(TASKS))
+    parser.add_argument("--tasks", nargs="+", help="default: the study's tasks")
     parser.add_argument(
         "--first-seed",
         type=int,
@@ -123,17 +142,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--dry-run", action="store_true", help="print the commands, train nothing")
     args = parser.parse_intermixed_args(argv)  # settings may follow the options
-    unknown = [s for s in args.settings if s not in STUDIES[args.study]]
+    study = STUDIES[args.study]
+    unknown = [s for s in args.settings if s not in study.settings]
     if unknown:
         parser.error(
-            f"unknown setting(s) {', '.join(unknown)} of {args.study}: "
-            f"{', '.join(STUDIES[args.study])}"
+            f"unknown setting(s) {', '.join(unknown)} of {args.study}: {', '.join(study.settings)}"
         )
     cells = [
         cell_command(args.results.resolve(), args.study, setting, model, task, args.first_seed)
-        for setting in args.settings or STUDIES[args.study]
-        for task in args.tasks
-        for model in args.models
+        for setting in args.settings or study.settings
+        for task in args.tasks or study.tasks
+        for model in args.models or study.models
     ]
     if args.dry_run:
         for _, command in cells:

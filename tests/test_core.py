@@ -559,6 +559,45 @@ def test_a_preset_sets_its_flags_and_an_explicit_flag_wins(module):
     assert set(given) == {"gamma", "preset", "normalize_rewards"}
 
 
+@pytest.mark.parametrize("std_param", ["sigmoid", "softplus"])
+def test_std_param_maps_the_raw_output_to_a_bounded_or_a_floored_std(std_param):
+    cfg = dataclasses.replace(CFG, norm="none", std_param=std_param, min_std=0.01, max_std=0.5)
+    raw = np.array([-30.0, 0.0, 30.0], np.float32)
+    actor = constant_actor(cfg, 0.0, 0.0)
+    stds = []
+    for value in raw:
+        actor["layer2"]["bias"] = jnp.array([0.0, value])
+        stds.append(float(R.policy_mean_std(actor, jnp.zeros((1, 2)), cfg)[1][0, 0]))
+    if std_param == "sigmoid":  # between the bounds, at their middle for a raw 0
+        np.testing.assert_allclose(stds, [0.01, 0.255, 0.5], rtol=1e-5)
+    else:  # the floor plus softplus: past max_std with nothing to stop it
+        np.testing.assert_allclose(stds, [0.01, 0.01 + np.log(2), 30.01], rtol=1e-5)
+
+
+def test_no_normalize_advantages_feeds_the_surrogate_the_raw_advantages():
+    cfg = dataclasses.replace(CFG, zeta=0.0, norm="none", normalize_advantages=False)
+    actor = constant_actor(cfg, 0.0, 0.0)
+    critic = jax.tree_util.tree_map(
+        jnp.zeros_like, R.init_network(jax.random.PRNGKey(1), 2, 1, 3, cfg)
+    )
+    sigma = 1e-3 + (1 - 1e-3) * 0.5
+    logp_old = -np.log(sigma) - 0.5 * np.log(2 * np.pi)  # action at the mean: ratio 1
+    batch = R.Batch(
+        obs=jnp.zeros((2, 2)),
+        action=jnp.zeros((2, 1)),
+        logp_old=jnp.full(2, logp_old),
+        value_old=jnp.zeros(2),
+        advantage=jnp.array([1.0, 3.0]),
+        ret=jnp.zeros(2),
+    )
+    params = {"actor": actor, "critic": critic}
+    raw = R.rpo_loss(params, batch, jax.random.PRNGKey(0), cfg)[1]["policy_loss"]
+    normed_cfg = dataclasses.replace(cfg, normalize_advantages=True)
+    normed = R.rpo_loss(params, batch, jax.random.PRNGKey(0), normed_cfg)[1]["policy_loss"]
+    np.testing.assert_allclose(raw, -2.0, rtol=1e-5)  # -mean(1 x [1, 3])
+    np.testing.assert_allclose(normed, 0.0, atol=1e-6)  # -mean([-1, 1])
+
+
 def test_tanh_mean_keeps_the_policy_mean_inside_the_action_range():
     # --tanh-mean (tuned): the mean is tanh of the network's output, so it cannot drift past
     # the clip at +-1, where the env sees one action whatever the mean does; the std is as before.
