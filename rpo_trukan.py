@@ -255,10 +255,14 @@ def powers_of(x: jax.Array, order: int) -> list[jax.Array]:
 
 
 def shared_basis_by_term(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
-    """x (B, I), knots (I, K) -> [x^0..x^k, relu(x - t_j)^k] stacked (B, k+1+K, I): with the
-    inputs innermost they and their gradient vectorise on the CPU (docs/performance.md)."""
+    """x (B, I), knots (I, K) -> [x^1..x^k, relu(x - t_j)^k] stacked (B, k+K, I), the basis
+    without its x^0 term: that term's coefficients only add a constant to each output, which
+    apply_layer adds to the bias. (A column of ones in the stack made XLA's CPU backend
+    materialise it and copy the whole stack: the layer's forward and backward took 1.8x as
+    long, docs/performance.md.) With the inputs innermost the terms and their gradient
+    vectorise on the CPU."""
     truncated = [jax.nn.relu(x - knots[:, j]) ** order for j in range(knots.shape[1])]
-    return jnp.stack(powers_of(x, order) + truncated, axis=1)
+    return jnp.stack(powers_of(x, order)[1:] + truncated, axis=1)
 
 
 def truncated_terms(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
@@ -269,7 +273,8 @@ def truncated_terms(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
 def trukan_basis(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
     """x (B, I), knots (I, K) or (I, O, K) -> the basis per edge, (B, I, [O,] k+1+K)."""
     if knots.ndim == 2:
-        return shared_basis_by_term(x, knots, order).swapaxes(1, 2)
+        basis = shared_basis_by_term(x, knots, order).swapaxes(1, 2)  # (B, I, k+K)
+        return jnp.concatenate([jnp.ones_like(basis[..., :1]), basis], axis=-1)
     truncated = truncated_terms(x, knots, order)
     powers = jnp.stack(powers_of(x[:, :, None], order), axis=-1)  # (B, I, 1, k+1)
     return jnp.concatenate(
@@ -313,19 +318,21 @@ def bounded_inputs(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
 
 
 def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
-    """y_o = sum_i phi_io(x_i) + b_o, one contraction over (input, basis)."""
+    """y_o = sum_i phi_io(x_i) + b_o, one contraction over (input, basis). The x^0 terms
+    c_io0 sum to a constant per output, added to the bias."""
     x = bounded_inputs(layer, x, cfg)
     knots = layer_knots(layer, cfg)
     k = cfg.order
-    if knots.ndim == 2:  # shared knots: one (B, (k+1+K) I) @ ((k+1+K) I, O) matmul
-        coef = layer["coef"].transpose(2, 0, 1).reshape(-1, layer["coef"].shape[1])
-        return shared_basis_by_term(x, knots, k).reshape(x.shape[0], -1) @ coef + layer["bias"]
-    # Per-output knots: only the truncated terms are per edge (B, I, O, K), the powers (B, I, k+1)
-    powers = jnp.einsum("bid,iod->bo", jnp.stack(powers_of(x, k), -1), layer["coef"][..., : k + 1])
-    truncated = jnp.einsum(
-        "biok,iok->bo", truncated_terms(x, knots, k), layer["coef"][..., k + 1 :]
-    )
-    return powers + truncated + layer["bias"]
+    coef = layer["coef"]  # (I, O, k+1+K)
+    bias = layer["bias"] + coef[:, :, 0].sum(0)
+    if knots.ndim == 2:  # shared knots: one (B, (k+K) I) @ ((k+K) I, O) matmul
+        flat = coef[:, :, 1:].transpose(2, 0, 1).reshape(-1, coef.shape[1])
+        return shared_basis_by_term(x, knots, k).reshape(x.shape[0], -1) @ flat + bias
+    # Per-output knots: only the truncated terms are per edge (B, I, O, K), the powers (B, I, k)
+    powers = jnp.stack(powers_of(x, k)[1:], -1)
+    powers = jnp.einsum("bid,iod->bo", powers, coef[..., 1 : k + 1])
+    truncated = jnp.einsum("biok,iok->bo", truncated_terms(x, knots, k), coef[..., k + 1 :])
+    return powers + truncated + bias
 
 
 def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:

@@ -114,6 +114,34 @@ def test_layer_output_shapes_and_edge_formula(knots):
     np.testing.assert_allclose(y, expected + np.array([0.5, -1.0]), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("knots", ["shared", "per-output"])
+def test_layer_folds_the_x0_terms_into_the_bias_with_the_plain_formulas_values_and_gradients(
+    knots,
+):
+    # apply_layer adds sum_i c_io0 to the bias instead of contracting a column of ones; the
+    # plain formula contracts the whole basis (trukan_basis, checked against numpy above)
+    cfg = dataclasses.replace(CFG, learnable_knots=True, knots=knots, coef_init="fan-in")
+    layer = R.init_network(jax.random.PRNGKey(2), 7, 5, 6, cfg)["layer1"]
+    layer["knot_logits"] = jax.random.normal(jax.random.PRNGKey(3), layer["knot_logits"].shape)
+    x = jax.random.normal(jax.random.PRNGKey(4), (32, 6))
+
+    def plain(layer, x):
+        u = R.bounded_inputs(layer, x, cfg)
+        basis = R.trukan_basis(u, R.layer_knots(layer, cfg), cfg.order)  # (B, I, [O,] k+1+K)
+        spec = "bik,iok->bo" if basis.ndim == 3 else "biok,iok->bo"
+        return jnp.einsum(spec, basis, layer["coef"]) + layer["bias"]
+
+    def loss(apply):
+        return lambda layer, x: (apply(layer, x) ** 2).sum()
+
+    ours = R.apply_layer(layer, x, cfg)
+    chex.assert_trees_all_close(ours, plain(layer, x), rtol=1e-5, atol=1e-6)
+    grads = jax.grad(loss(lambda p, v: R.apply_layer(p, v, cfg)), argnums=(0, 1))(layer, x)
+    chex.assert_trees_all_close(
+        grads, jax.grad(loss(plain), argnums=(0, 1))(layer, x), rtol=1e-5, atol=1e-5
+    )
+
+
 def test_layer_norm_and_tanh_keep_huge_inputs_finite_where_the_powers_overflow_without():
     x = 1e4 * jax.random.normal(jax.random.PRNGKey(5), (16, 67))
     for norm in ("layernorm", "tanh", "none"):
