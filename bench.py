@@ -4,6 +4,7 @@
     python bench.py --tiny               # CPU smoke size
     python bench.py --trainers --brax    # also time the four trainers and Brax PPO
     python bench.py --profile            # also where the actors' time goes
+    python bench.py --vs-brax --env-only # rpo_mlp.py --preset brax against brax_ppo.py, whole runs
 
 Prints one table and writes it as JSON (--out).
 """
@@ -16,13 +17,17 @@ import functools
 import importlib.util
 import json
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+import analyze
 import brax_ppo
 import common
 import rpo_kan
@@ -92,12 +97,20 @@ def mlp_width(params: int, obs: int, out: int) -> int:
     return min(range(4, 2048), key=lambda h: abs(obs * h + h * h + h * out + 2 * h + out - params))
 
 
-# The actors the network section times: the KANs and per-output learnable knots; rpo_mlp's
-# network is timed at the policy and the value budgets as the yardstick.
-NETWORKS = {
-    **{name: MODELS[name] for name in ("TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN")},
-    "TruKAN per-output": (rpo_trukan, {"learnable_knots": True, "knots": "per-output"}),
-}
+# The actors the network section times: each KAN with the paper's network flags and with
+# --preset tuned's (TruKAN: --norm tanh instead of its LayerNorms), and per-output learnable
+# knots; rpo_mlp's network is timed at the policy and the value budgets as the yardstick.
+def network_variants() -> dict:
+    networks = {}
+    for name in ("TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN"):
+        module, overrides = MODELS[name]
+        networks[name] = (module, overrides)
+        networks[f"{name}, tuned"] = (module, {**module.PRESETS["tuned"], **overrides})
+    networks["TruKAN per-output"] = (rpo_trukan, {"learnable_knots": True, "knots": "per-output"})
+    return networks
+
+
+NETWORKS = network_variants()
 
 
 def actor(module, overrides: dict, out: int = 42, hidden: int | None = None):
@@ -177,14 +190,16 @@ def network_profile(batch: int, repeats: int) -> dict:
     actor's forward pass alone and forward + backward, and forward + backward with one piece
     replaced on a copy of its module: SineKAN with XLA's sin (jnp.sin), with its sine replaced
     by its argument, with its frequencies' gradient stopped; TruKAN-Fixed without LayerNorm,
-    and with its basis built in the layout (B, I, k+1+K) and transposed."""
-    with_sin, without_sine, fixed_freq, edge_major = (
+    with its basis built in the layout (B, I, k+K) and transposed, and with its x^0 terms
+    contracted as a column of ones in the basis instead of added to the bias."""
+    with_sin, without_sine, fixed_freq, edge_major, ones_column = (
         module_copy(module, tag)
         for module, tag in (
             (rpo_sinekan, "sin"),
             (rpo_sinekan, "arg"),
             (rpo_sinekan, "freq"),
             (rpo_trukan, "bif"),
+            (rpo_trukan, "ones"),
         )
     )
     with_sin.sine = jnp.sin
@@ -194,7 +209,8 @@ def network_profile(batch: int, repeats: int) -> dict:
     )
     edge_major.shared_basis_by_term = lambda x, knots, order: rpo_trukan.trukan_basis(
         x, knots, order
-    ).transpose(0, 2, 1)
+    )[..., 1:].transpose(0, 2, 1)
+    ones_column.apply_layer = layer_with_a_column_of_ones
     nets = {"MLP h=180 ->42": actor(rpo_mlp, {}, 42, 180)}
     nets.update(
         {
@@ -212,11 +228,23 @@ def network_profile(batch: int, repeats: int) -> dict:
         ("SineKAN, sine -> argument", without_sine, {}),
         ("SineKAN, frequencies' gradient stopped", fixed_freq, {}),
         ("TruKAN-Fixed, no LayerNorm", rpo_trukan, {"norm": "none"}),
-        ("TruKAN-Fixed, basis (B, I, k+1+K) transposed", edge_major, {}),
+        ("TruKAN-Fixed, basis (B, I, k+K) transposed", edge_major, {}),
+        ("TruKAN-Fixed, x^0 as a column of ones", ones_column, {}),
     ):
         params, apply, _ = actor(module, overrides)
         fns[name] = (loss_gradient(apply), params)
     return interleaved_ms(fns, batch, repeats, {}, yardstick="MLP h=180 ->42")
+
+
+def layer_with_a_column_of_ones(layer: dict, x: jax.Array, cfg) -> jax.Array:
+    """TruKAN's shared-knot layer contracting its whole basis, x^0 as a stacked column of ones
+    (what rpo_trukan.apply_layer adds to the bias instead: XLA's CPU backend materialises the
+    ones and copies the stack)."""
+    x = rpo_trukan.bounded_inputs(layer, x, cfg)
+    knots = rpo_trukan.layer_knots(layer, cfg)
+    basis = rpo_trukan.trukan_basis(x, knots, cfg.order).transpose(0, 2, 1)  # (B, k+1+K, I)
+    coef = layer["coef"].transpose(2, 0, 1).reshape(-1, layer["coef"].shape[1])
+    return basis.reshape(x.shape[0], -1) @ coef + layer["bias"]
 
 
 def trainer_throughput(name: str, task: str, num_envs: int, unroll: int) -> dict:
@@ -291,6 +319,47 @@ def brax_ppo_throughput(task: str, num_envs: int, tiny: bool) -> dict:
     }
 
 
+# --vs-brax: our trainer at Brax PPO's settings and networks against Brax PPO itself, at the
+# CPU grid's size, each a whole run (compile, training, an evaluation at its start and end).
+VS_BRAX_TASK = "PointMass"
+VS_BRAX_SIZE = ["--num-envs", "64", "--num-eval-envs", "16", "--total-steps", "307200",
+                "--eval-every", "307200", "--seed", "0"]  # fmt: skip
+
+
+def versus_brax() -> dict:
+    """rpo_mlp.py --preset brax and brax_ppo.py one after the other on VS_BRAX_TASK: each
+    run's training env steps/s and wall time, and ours over Brax PPO's."""
+    root = Path(__file__).resolve().parent
+    commands = {
+        "ours": [sys.executable, "rpo_mlp.py", "--preset", "brax"],
+        "brax_ppo": [sys.executable, "brax_ppo.py"],
+    }
+    runs = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, command in commands.items():
+            run_dir = Path(tmp) / name
+            start = time.time()
+            subprocess.run(
+                [*command, "--task", VS_BRAX_TASK, *VS_BRAX_SIZE, "--run-dir", str(run_dir)],
+                cwd=root,
+                check=True,
+                stdout=subprocess.DEVNULL,
+            )
+            runs[name] = run_summary(run_dir, time.time() - start)
+    return {
+        **runs,
+        "sps_ratio": runs["ours"]["train_sps"] / runs["brax_ppo"]["train_sps"],
+        "wall_ratio": runs["ours"]["wall_s"] / runs["brax_ppo"]["wall_s"],
+    }
+
+
+def run_summary(run_dir: Path, wall_s: float) -> dict:
+    """A finished run's training env steps/s (analyze.py table's) and its wall time."""
+    config, records = common.run_records(run_dir)
+    sps = analyze.train_rate([analyze.Run(config, records)])
+    return {"train_sps": float(sps.replace(",", "")), "wall_s": wall_s}
+
+
 def print_table(report: dict) -> None:
     env_sps = report["env_only"]["sps"]
     brax_sps = report.get("brax_ppo", {}).get("sps")
@@ -340,6 +409,15 @@ def print_table(report: dict) -> None:
             f"one batched reset {cost['reset_ms']:.2f} ms = {cost['reset_in_steps']:.1f} "
             f"batched steps ({cost['step_ms']:.2f} ms)"
         )
+    if "vs_brax" in report:
+        vs = report["vs_brax"]
+        print(
+            f"{VS_BRAX_TASK} at 64 envs, 307,200 steps: rpo_mlp.py --preset brax trains at "
+            f"{vs['ours']['train_sps']:,.0f} env steps/s, brax_ppo.py at "
+            f"{vs['brax_ppo']['train_sps']:,.0f} ({vs['sps_ratio']:.2f}x); whole runs "
+            f"{vs['ours']['wall_s']:.0f} s and {vs['brax_ppo']['wall_s']:.0f} s "
+            f"({vs['wall_ratio']:.2f}x the time)"
+        )
     if "phases" in report:
         ph = report["phases"]
         learn_share = ph["learn_ms"] / (ph["collect_ms"] + ph["learn_ms"])
@@ -375,6 +453,12 @@ def main(argv=None) -> int:
         "--profile",
         action="store_true",
         help="also time the actors' forward passes and pieces (network_profile)",
+    )
+    parser.add_argument(
+        "--vs-brax",
+        action="store_true",
+        help="rpo_mlp.py --preset brax against brax_ppo.py, whole runs one after the other "
+        f"({VS_BRAX_TASK}, 64 envs, 307,200 steps, one seed)",
     )
     parser.add_argument("--tiny", action="store_true", help="CPU smoke size (8 envs, batch 256)")
     parser.add_argument(
@@ -424,6 +508,8 @@ def main(argv=None) -> int:
             args.task, args.num_envs, args.unroll, args.repeats
         )
         sections.update(trainers)
+    if args.vs_brax:
+        sections["vs_brax"] = versus_brax
     sections["env_only_lockstep"] = lambda: env_only(
         args.task, args.num_envs, args.unroll, args.repeats, False
     )

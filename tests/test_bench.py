@@ -6,6 +6,7 @@ import json
 import jax
 
 import bench
+import common
 
 
 def test_bench_tiny_writes_every_section(tmp_path, capsys):
@@ -14,11 +15,10 @@ def test_bench_tiny_writes_every_section(tmp_path, capsys):
     report = json.loads(out.read_text())
     assert report["env_only"]["sps"] > 0 and report["env_only_lockstep"]["sps"] > 0
     assert report["reset_cost"]["reset_in_steps"] > 0
+    kans = ("TruKAN-Fixed", "TruKAN-Learnable", "KAN", "SineKAN")
     assert set(report["network"]) == {
-        "TruKAN-Fixed",
-        "TruKAN-Learnable",
-        "KAN",
-        "SineKAN",
+        *kans,
+        *(f"{name}, tuned" for name in kans),  # --preset tuned's network flags
         "TruKAN per-output",
         "MLP h=180 ->42",
         "MLP h=163 ->1",
@@ -33,6 +33,7 @@ def test_bench_tiny_writes_every_section(tmp_path, capsys):
         "SineKAN, forward only",
         "SineKAN, jnp.sin",
         "TruKAN-Fixed, no LayerNorm",
+        "TruKAN-Fixed, x^0 as a column of ones",
         "KAN, forward only",
     } <= set(profile) and profile["MLP h=180 ->42"]["x_mlp"] == 1.0
     assert bench.rpo_sinekan.sine is not jax.numpy.sin  # the profile's variants are copies
@@ -43,3 +44,23 @@ def test_bench_tiny_writes_every_section(tmp_path, capsys):
     assert bench.main(["--tiny", "--task", "CartpoleSwingup", "--out", str(out), "--resume"]) == 0
     assert json.loads(out.read_text()) == report
     assert "env_only: kept from" in capsys.readouterr().out
+
+
+def test_vs_brax_compares_the_training_rate_and_the_wall_time_of_both_runs(tmp_path):
+    # two finished runs as versus_brax reads them: ours logs train_seconds per chunk (3 seeds
+    # would multiply), Brax PPO its training env steps/s per eval
+    ours, brax = tmp_path / "ours", tmp_path / "brax"
+    for path, model in ((ours, "MLP"), (brax, "Brax-PPO")):
+        path.mkdir()
+        (path / "config.json").write_text(json.dumps({"task": "PointMass", "model": model}))
+    for steps, seconds in ((0, 0.0), (1000, 0.5), (2000, 0.25)):
+        common.append_metrics(
+            ours, {"seed": 0, "env_steps": steps, "eval_return_mean": 1.0, "train_seconds": seconds}
+        )
+    for steps, sps in ((0, 0.0), (2000, 1000.0)):
+        common.append_metrics(
+            brax, {"seed": 0, "env_steps": steps, "eval_return_mean": 1.0, "sps": sps}
+        )
+    # ours: 2000 and 4000 steps/s, median 3000
+    assert bench.run_summary(ours, 60.0) == {"train_sps": 3000.0, "wall_s": 60.0}
+    assert bench.run_summary(brax, 90.0) == {"train_sps": 1000.0, "wall_s": 90.0}
