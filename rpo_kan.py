@@ -130,6 +130,11 @@ class Config:
     )
     tanh_mean: bool = _flag(False, "policy mean = tanh(network output), in the action range")
     min_std: float = _flag(1e-3, "lower bound of the policy std")
+    min_std_at_zeta: bool = _flag(
+        False,
+        "the std's lower bound is zeta, whatever --min-std says: with --perturb rollout a std "
+        "that falls to about zeta collapses (docs/deviations.md)",
+    )
     max_std: float = _flag(1.0, "upper bound of the policy std (actions live in [-1, 1])")
     std_param: str = _flag(
         "sigmoid",
@@ -168,10 +173,13 @@ class Config:
     )
 
     def resolved(self) -> Config:
-        """Fill the per-task defaults that were left unset."""
+        """Fill the per-task defaults that were left unset (and --min-std-at-zeta's floor)."""
         defaults = TASK_DEFAULTS.get(self.task, TASK_DEFAULTS["walk"])
         filled = {k: v for k, v in defaults.items() if getattr(self, k) is None}
-        return dataclasses.replace(self, **filled)
+        cfg = dataclasses.replace(self, **filled)
+        if cfg.min_std_at_zeta:
+            cfg = dataclasses.replace(cfg, min_std=cfg.zeta)
+        return cfg
 
     @property
     def batch_size(self) -> int:
@@ -595,9 +603,9 @@ class Trainer(NamedTuple):
 
 def make_train(cfg: Config) -> Trainer:
     """Wire the core into scans: train_chunk runs iterations_per_chunk x (rollout, GAE, update)."""
+    cfg = cfg.resolved()
     common.validate_flags(cfg)  # ValueError, one sentence, for a configuration that cannot run
     validate_network(cfg)
-    cfg = cfg.resolved()
     env = common.make_env(cfg.task, cfg.num_envs, cfg.impl, cfg.episode_length, cfg.unroll_length)
     eval_env = common.make_env(cfg.task, cfg.num_eval_envs, cfg.impl, cfg.episode_length)
     hidden = cfg.hidden or choose_hidden(env.obs_size, env.action_size, cfg)

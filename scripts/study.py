@@ -40,7 +40,7 @@ MODELS = {
 
 
 class Study(NamedTuple):
-    settings: dict[str, str]  # setting -> its flags; the first is the reference
+    settings: dict[str, str]  # setting -> its flags
     models: tuple[str, ...] = ("trukan-fixed", "mlp")
     tasks: tuple[str, ...] = TASKS
     size: str = GRID_SIZE
@@ -59,6 +59,22 @@ STUDIES = {
             "tuned+clip-each0.5": "--preset tuned --max-grad-norm 0.5 --clip-grads per-network",
             "tuned+policy-lr0.3": "--preset tuned --policy-lr-scale 0.3",
         }
+    ),
+    # RPO's perturbation at the tuned schedule (whose zeta is 0: the tuned grid is the
+    # reference), in the grid's placement and in the paper's with the std floored at zeta
+    "rpo": Study(
+        {
+            **{
+                f"tuned+zeta{zeta}": f"--preset tuned --zeta {zeta} --perturb update"
+                for zeta in (0.1, 0.2, 0.05)
+            },
+            **{
+                f"tuned+zeta{zeta}+rollout": f"--preset tuned --zeta {zeta} --perturb rollout "
+                f"--min-std {zeta}"
+                for zeta in (0.1, 0.2, 0.05)
+            },
+        },
+        models=("trukan-fixed", "mlp", "trukan-learnable"),
     ),
     # What drives the humanoid's policy std up, from the humanoid defaults (the paper's
     # preset; a deterministic reset, so two eval episodes are as good as 128)
