@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 NOW := $(shell date +%Y%m%d-%H%M%S)
 
-.PHONY: install lint test run render-libs plot bench reproduce reproduce-cpu clean
+.PHONY: install lint test tables run render-libs plot bench reproduce reproduce-cpu clean
 
 install: $(STAMP)
 
@@ -48,6 +48,10 @@ render-libs:
 	@ldconfig -p | grep -q 'libEGL_mesa\|libEGL_nvidia' || \
 	  { apt-get update -q && apt-get install -y -q libegl1 libegl-mesa0 libgl1-mesa-dri; }
 
+# Every table in the README and docs/ rebuilt from the committed results/ (analyze.py docs).
+tables: install
+	$(BIN)/python analyze.py docs README.md docs/*.md
+
 # Figure-2-style plot of every run under runs/ (override RUNS=... OUT=...).
 RUNS ?= $(wildcard runs/*)
 OUT ?= fig.png
@@ -57,38 +61,40 @@ plot: install
 bench: install
 	$(BIN)/python bench.py --trainers --brax --out bench.json
 
-# The paper's grid (and the MLP control), 5 seeds per program; rerunning resumes unfinished runs from their checkpoints.
-# Then Playground's Brax PPO on HumanoidWalk at 29.5M steps, the most whole eval intervals of
-# its own within the paper's 32M (one sitting, no resume).
+# The paper's grid (and the MLP control) in results/humanoid-paper/, 5 seeds per program;
+# rerunning resumes unfinished runs from their checkpoints. Then Playground's Brax PPO on
+# HumanoidWalk at 29.5M steps, the most whole eval intervals of its own within the paper's
+# 32M (one sitting: it cannot resume).
 GRID = "trukan-fixed rpo_trukan.py" "trukan-learnable rpo_trukan.py --learnable-knots" \
        "kan rpo_kan.py" "sinekan rpo_sinekan.py" "mlp rpo_mlp.py"
+HUMANOID_RESULTS ?= results/humanoid-paper
 BRAX_STEPS := 29491200
 reproduce: install
 	for task in walk stand run; do for model in $(GRID); do \
-	  set -- $$model; dir=results/$$1-$$task; shift; \
+	  set -- $$model; dir=$(HUMANOID_RESULTS)/$$1-$$task; shift; \
 	  if [ -f $$dir/checkpoint.npz ]; then $(BIN)/python $$1 --resume $$dir || exit 1; \
 	  else $(BIN)/python "$$@" --task $$task --num-seeds 5 --run-dir $$dir || exit 1; fi; \
 	done; done
-	dir=results/brax_ppo-walk; grep -qs '"env_steps": $(BRAX_STEPS),' $$dir/metrics.jsonl || \
+	dir=$(HUMANOID_RESULTS)/brax_ppo-walk; grep -qs '"env_steps": $(BRAX_STEPS),' $$dir/metrics.jsonl || \
 	  { rm -rf $$dir; $(BIN)/python brax_ppo.py --task walk --total-steps $(BRAX_STEPS) \
 	    --run-dir $$dir; }
-	$(BIN)/python analyze.py plot results/*-* -o docs/figure2.png
-	$(BIN)/python analyze.py table --paper-grid results/*-*
+	$(BIN)/python analyze.py plot $(HUMANOID_RESULTS)/* -o docs/figure2.png
+	$(BIN)/python analyze.py table --paper-grid $(HUMANOID_RESULTS)/*
 
 # The CPU grid (docs/results.md): the five models and Brax PPO on three small DM
 # Control tasks, 3 seeds each (one vmapped program per model and task; Brax PPO one program
 # per seed), all at one env count and step budget. PRESET=paper (the paper's walk settings,
-# --perturb update for every model) writes results/cpu; another preset (PRESET=brax: Brax
-# PPO's settings) writes results/cpu-PRESET and shares Brax PPO's cells in results/cpu (same
-# size). CPU_MODELS='"mlp rpo_mlp.py"' runs one model. Rerunning skips finished cells and
+# --perturb update for every model) writes results/cpu-paper, PRESET=tuned results/cpu-tuned;
+# every preset shares Brax PPO's cells in results/brax-ppo (same size).
+# CPU_MODELS='"mlp rpo_mlp.py"' runs one model. Rerunning skips finished cells and
 # resumes unfinished RPO ones from their checkpoints; an unfinished Brax PPO cell restarts
 # (Brax cannot resume). Compiled programs are cached in .jax_cache, which shortens Brax PPO's
 # later seeds. CPU_STEPS must be a whole number of CPU_EVAL and of Brax PPO's eval interval
 # (307,200 steps at 64 envs). CPU_JOBS=2 trains two cells side by side (one program keeps
 # only ~1.4 of 2 cores busy); a failed cell fails the grid once the others have finished.
 PRESET ?= paper
-CPU_RESULTS ?= $(if $(filter paper,$(PRESET)),results/cpu,results/cpu-$(PRESET))
-BRAX_RESULTS ?= results/cpu
+CPU_RESULTS ?= results/cpu-$(PRESET)
+BRAX_RESULTS ?= results/brax-ppo
 CPU_TASKS ?= WalkerWalk CartpoleSwingup PointMass
 CPU_ENVS ?= 64
 CPU_STEPS ?= 307200

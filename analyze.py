@@ -14,7 +14,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import glob
 import importlib
+import os
+import re
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -227,6 +231,77 @@ def results_table(
             lines.append("| " + " | ".join([row] + texts) + " |")
         tables.append("\n".join(lines))
     return "\n\n".join(tables)
+
+
+# === The docs' tables: regenerated from the committed runs =================================
+# A table in a markdown file sits between `<!-- table: ARGS -->` and `<!-- end table -->`;
+# `analyze.py docs FILE ...` (make tables) replaces what is between them with the output of
+# `analyze.py table ARGS`, its paths relative to the repository, globs expanded in sorted order.
+
+TABLE_START = re.compile(r"^<!-- table: (.+) -->$")
+TABLE_END = "<!-- end table -->"
+
+
+def table_for(args_text: str, root: Path) -> str:
+    """The output of `analyze.py table ARGS` run from root."""
+    words = []
+    for word in shlex.split(args_text):
+        if glob.has_magic(word):
+            matches = sorted(str(p.relative_to(root)) for p in root.glob(word))
+            if not matches:
+                raise ValueError(f"{word} in a table marker matches no run directory")
+            words += matches
+        else:
+            words.append(word)
+    args = make_parser().parse_args(["table", *words])
+    here = Path.cwd()
+    try:  # the run directories are relative to the repository, as in the markers
+        os.chdir(root)
+        return table_command(args)
+    finally:
+        os.chdir(here)
+
+
+def regenerate_tables(text: str, root: Path) -> str:
+    """text with every marked table rebuilt from the runs under root."""
+    lines = text.split("\n")
+    out = []
+    i = 0
+    while i < len(lines):
+        out.append(lines[i])
+        start = TABLE_START.match(lines[i])
+        i += 1
+        if not start:
+            continue
+        end = next((j for j in range(i, len(lines)) if lines[j] == TABLE_END), None)
+        if end is None:
+            raise ValueError(f"a table marker ({start.group(1)}) has no {TABLE_END} line")
+        out += [table_for(start.group(1), root), TABLE_END]
+        i = end + 1
+    return "\n".join(out)
+
+
+def docs_command(args: argparse.Namespace) -> str:
+    root = Path(__file__).resolve().parent
+    stale = []
+    for name in args.files:
+        path = Path(name)
+        if not path.exists():
+            raise FileNotFoundError(f"{path} not found")
+        old = path.read_text()
+        new = regenerate_tables(old, root)
+        if new != old:
+            stale.append(str(path))
+            if not args.check:
+                path.write_text(new)
+    if args.check and stale:
+        raise ValueError(
+            f"tables differ from the committed runs in {', '.join(stale)} (run make tables)"
+        )
+    verb = "would change" if args.check else "rewrote"
+    return f"{verb} {len(stale)} of {len(args.files)} file(s)" + (
+        f": {', '.join(stale)}" if stale else ""
+    )
 
 
 # === A trained run: its rpo file, its checkpoint, its last evaluation episode ================
@@ -449,6 +524,17 @@ def make_parser() -> argparse.ArgumentParser:
     edges.add_argument("-o", "--out", default="edges.png", help="output PNG (default edges.png)")
     edges.add_argument("--top", type=int, default=16, help="edges to draw, most important first")
     edges.set_defaults(run=edges_command)
+    docs = commands.add_parser(
+        "docs",
+        help="rebuild the tables marked in markdown files from the committed runs (make tables)",
+    )
+    docs.add_argument("files", nargs="+", help="markdown files (README.md docs/*.md)")
+    docs.add_argument(
+        "--check",
+        action="store_true",
+        help="change nothing; exit 2 if a table differs from what the runs give",
+    )
+    docs.set_defaults(run=docs_command)
     video = commands.add_parser("video", help="render one deterministic evaluation episode")
     video.add_argument("run_dir", help="run directory with config.json and checkpoint.npz")
     video.add_argument(

@@ -39,14 +39,73 @@ MODELS = {
 }
 
 
+class Only(NamedTuple):
+    """A setting's flags where it applies to some of its study's models and tasks only."""
+
+    flags: str
+    models: tuple[str, ...] | None = None  # None: the study's
+    tasks: tuple[str, ...] | None = None
+
+
 class Study(NamedTuple):
-    settings: dict[str, str]  # setting -> its flags
+    settings: dict[str, str | Only]  # setting -> its flags
     models: tuple[str, ...] = ("trukan-fixed", "mlp")
     tasks: tuple[str, ...] = TASKS
     size: str = GRID_SIZE
 
 
+def setting_cells(study: Study, setting: str) -> tuple[str, tuple[str, ...], tuple[str, ...]]:
+    """(flags, models, tasks) of one setting of a study."""
+    value = study.settings[setting]
+    if isinstance(value, str):
+        return value, study.models, study.tasks
+    return value.flags, value.models or study.models, value.tasks or study.tasks
+
+
+TRUKAN = ("trukan-fixed",)
+MLP = ("mlp",)
+SINEKAN = ("sinekan",)
+POINTMASS = ("PointMass",)
+TWO_TASKS = ("PointMass", "CartpoleSwingup")
+
+
 STUDIES = {
+    # One setting changed at a time from a preset (paper: its grid is results/cpu-paper, brax:
+    # results/cpu-brax, tuned: results/cpu-tuned), in the grid's placement of the perturbation.
+    "ablation": Study(
+        {
+            "paper+gamma": Only("--gamma 0.995", tasks=TWO_TASKS),
+            "paper+steps": Only("--accumulate 1", tasks=TWO_TASKS),  # 4x the AdamW steps
+            "paper+ent": Only("--ent-coef 0.01", tasks=TWO_TASKS),
+            "paper+gamma+steps+ent": Only(
+                "--gamma 0.995 --accumulate 1 --ent-coef 0.01", tasks=POINTMASS
+            ),
+            "paper+no-ln": Only("--norm none", TRUKAN, POINTMASS),
+            "paper+no-input-ln": Only("--norm layernorm-hidden", TRUKAN, TWO_TASKS),
+            "brax": Only("--preset brax", TRUKAN, TWO_TASKS),
+            "brax+no-input-ln": Only("--preset brax --norm layernorm-hidden", TRUKAN, TWO_TASKS),
+            # the MLP with its own two layers of --hidden, and with one of Brax PPO's networks
+            "brax+our-widths": Only("--preset brax --widths hidden", MLP),
+            "brax+our-policy-widths": Only("--preset brax --widths brax-value", MLP, POINTMASS),
+            "brax+our-value-widths": Only("--preset brax --widths brax-policy", MLP, POINTMASS),
+            "tuned-tanh-mean": Only(
+                "--preset tuned --no-tanh-mean", ("trukan-fixed", "trukan-learnable", "kan")
+            ),
+            "tuned+tanh-mean": Only("--preset tuned --tanh-mean", MLP, POINTMASS),
+            "tuned-freq-low": Only("--preset tuned --freq-init reference", SINEKAN),
+            "tuned+freq-g": Only("--preset tuned --freq-init g", SINEKAN, POINTMASS),
+            "tuned+freq-g+kl": Only(
+                "--preset tuned --freq-init g --target-kl 0.05", SINEKAN, POINTMASS
+            ),
+            "tuned+freq-g+lr3e-4": Only(
+                "--preset tuned --freq-init g --learning-rate 3e-4", SINEKAN, POINTMASS
+            ),
+            "tuned+freq-g+lr5e-4": Only(
+                "--preset tuned --freq-init g --learning-rate 5e-4", SINEKAN, POINTMASS
+            ),
+        },
+        size=GRID_SIZE + " --perturb update",
+    ),
     # PPO's trust region at the tuned schedule (16 passes over 1,920 samples at lr 1e-3)
     "trust-region": Study(
         {
@@ -102,7 +161,7 @@ def cell_command(
     name = f"{model}-{task}" + (f"-s{first_seed}" if first_seed else "")
     run_dir = results / study / setting / name
     size = STUDIES[study].size
-    flags = STUDIES[study].settings[setting]
+    flags = setting_cells(STUDIES[study], setting)[0]
     command = [sys.executable, *shlex.split(MODELS[model]), "--task", task, *shlex.split(size)]
     command += ["--total-steps", str(TOTAL_STEPS), "--seed", str(first_seed), *shlex.split(flags)]
     command += ["--run-dir", str(run_dir)]
@@ -164,12 +223,16 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(
             f"unknown setting(s) {', '.join(unknown)} of {args.study}: {', '.join(study.settings)}"
         )
-    cells = [
-        cell_command(args.results.resolve(), args.study, setting, model, task, args.first_seed)
-        for setting in args.settings or study.settings
-        for task in args.tasks or study.tasks
-        for model in args.models or study.models
-    ]
+    cells = []
+    for setting in args.settings or study.settings:
+        _, models, tasks = setting_cells(study, setting)
+        for task in args.tasks or tasks:
+            for model in args.models or models:
+                cells.append(
+                    cell_command(
+                        args.results.resolve(), args.study, setting, model, task, args.first_seed
+                    )
+                )
     if args.dry_run:
         for _, command in cells:
             print(shlex.join(command[1:]))

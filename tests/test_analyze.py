@@ -5,7 +5,6 @@ import dataclasses
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import chex
 import numpy as np
@@ -186,47 +185,17 @@ def test_bad_analysis_input_is_one_error_line_and_exit_2_as_in_training(args, me
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0]
 
 
-def test_the_results_page_shows_the_table_of_the_committed_cpu_grid():
-    root = Path(common.__file__).parent
-    runs = sorted(str(p) for p in (root / "results" / "cpu").iterdir())
-    assert len(runs) == 3 * (5 + 3)  # 3 tasks x (5 RPO models, Brax PPO's 3 one-seed runs)
-    table = analyze.results_table(runs)
-    assert table.count("| 3 | 0.31M |") == 3 * 6  # every cell: 3 seeds, the whole budget
-    assert table in (root / "docs" / "results.md").read_text()
-
-
-def test_the_tuning_page_shows_the_tables_of_the_committed_parity_and_ablation_runs(capsys):
-    root = Path(common.__file__).parent
-    sys.path.insert(0, str(root / "scripts"))
-    import ablation_table
-
-    page = (root / "docs" / "tuning.md").read_text()
-    assert ablation_table.main() == 0
-    assert capsys.readouterr().out.strip() in page
-    parity = analyze.results_table(
-        [str(p) for p in sorted((root / "results" / "cpu-brax").iterdir())]
-    )
-    for row in parity.splitlines():
-        if row.startswith("| MLP |"):  # MLP-RPO --preset brax: last return and its seeds' range
-            assert row.split(" | ")[1] in page, row
-    tuned = sorted(str(p) for p in (root / "results" / "cpu-tuned").iterdir())
-    assert analyze.results_table(tuned) in page  # the tuned grid's table, as analyze.py prints it
-    mean_action = sorted(str(p) for p in (root / "results" / "brax-deterministic").iterdir())
-    assert analyze.results_table(mean_action) in page  # Brax PPO evaluated by its mean action
-    brax_advantage = sorted(str(p) for p in (root / "results" / "brax-advantage").glob("mlp-*"))
-    assert analyze.results_table(brax_advantage) in page  # the MLP with Brax's advantages
-    for cell in ("mlp-PointMass", "mlp-PointMass-squash"):  # Brax's init, then its policy too
-        assert analyze.results_table([str(root / "results" / "brax-init" / cell)]) in page
-    for cell in ("mlp-PointMass", "mlp-PointMass-batch"):  # every difference at once
-        assert analyze.results_table([str(root / "results" / "brax-all" / cell)]) in page
-    for task in ("PointMass", "CartpoleSwingup", "WalkerWalk"):  # Brax PPO's network widths
-        widths = sorted(str(p) for p in (root / "results" / "brax-widths").glob(f"mlp-{task}-s*"))
-        assert analyze.results_table(widths) in page
-    import seeds_table
-
-    assert seeds_table.table() in page  # PointMass over six seeds
-    long = sorted(str(p) for p in (root / "results" / "pointmass-long").iterdir())
-    assert analyze.results_table(long) in page  # SineKAN's PointMass at three times the steps
+def test_docs_check_names_a_stale_table_and_changes_nothing(tmp_path, capsys):
+    fake_run(tmp_path / "run", "KAN", 0, 0.0)
+    page = tmp_path / "page.md"
+    marker = f"<!-- table: --columns last {tmp_path / 'run'} -->"
+    page.write_text(f"# A page\n\n{marker}\n| stale |\n<!-- end table -->\n")
+    assert analyze.main(["docs", "--check", str(page)]) == 2
+    assert "tables differ from the committed runs" in capsys.readouterr().err
+    assert "| stale |" in page.read_text()
+    assert analyze.main(["docs", str(page)]) == 0  # make tables: rewritten from the run
+    assert "| KAN | 50.0 |" in page.read_text() and "| stale |" not in page.read_text()
+    assert analyze.main(["docs", "--check", str(page)]) == 0
 
 
 @pytest.fixture(scope="module")

@@ -3,6 +3,7 @@ the learning curve a run draws, the committed grids' flags."""
 
 import ast
 import dataclasses
+import importlib.util
 import json
 import os
 import subprocess
@@ -346,35 +347,39 @@ def test_an_rpo_file_and_common_copied_alone_train_and_draw_their_pictures(tmp_p
     assert source["argv"] == ["rpo_trukan.py", *flags, "--run-dir=run"]
 
 
-def test_every_committed_ablation_cell_ran_with_the_flags_ablation_sh_gives_it():
-    # config.json's flags against the command scripts/ablation.sh prints for that cell now: a
-    # preset or setting changed without its cells' book-keeping fails here (see tuning.md)
+def load_study_script():
+    """scripts/study.py as a module (scripts/ is no package)."""
+    path = Path(common.__file__).parent / "scripts" / "study.py"
+    spec = importlib.util.spec_from_file_location("study", path)
+    study = importlib.util.module_from_spec(spec)
+    sys.modules["study"] = study  # its NamedTuples look their module up
+    spec.loader.exec_module(study)
+    return study
+
+
+def test_every_committed_study_cell_ran_with_the_flags_study_py_gives_it():
+    # config.json's flags against the command scripts/study.py gives that cell now: a preset or
+    # a setting changed without its cells being rerun fails here, and so does a cell no
+    # setting names (results/ holds what the docs use)
+    study = load_study_script()
     root = Path(common.__file__).parent
-    cells = sorted((root / "results" / "ablation").glob("*/*"))
-    env = {
-        **os.environ,
-        "DRY_RUN": "1",
-        "MODELS": "mlp trukan-fixed trukan-learnable kan sinekan",
-        "TASKS": "PointMass CartpoleSwingup WalkerWalk",
-    }
-    settings = sorted({cell.parent.name for cell in cells})
-    printed = subprocess.run(
-        ["bash", "scripts/ablation.sh", *settings],
-        cwd=root,
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
-    commands = {
-        line.split(" --run-dir ")[1]: line.split(" --run-dir ")[0].split()
-        for line in printed.splitlines()
-    }
     modules = {m.__name__ + ".py": m for m in (rpo_kan, rpo_mlp, rpo_sinekan, rpo_trukan)}
-    for cell in cells:
-        script, *argv = commands[str(cell.relative_to(root))]
-        _assert_ran_with(cell, modules[script], argv)
-    assert len(cells) > 80
+    cells = 0
+    for name, spec in study.STUDIES.items():
+        for setting_dir in sorted((root / "results" / name).glob("*")):
+            assert setting_dir.name in spec.settings, f"{setting_dir} is no setting of {name}"
+            _, models, tasks = study.setting_cells(spec, setting_dir.name)
+            for cell in sorted(setting_dir.iterdir()):
+                model = next(m for m in models if cell.name.startswith(m + "-"))
+                task, _, seed = cell.name[len(model) + 1 :].partition("-s")
+                assert task in tasks, cell
+                _, command = study.cell_command(
+                    root / "results", name, setting_dir.name, model, task, int(seed or 0)
+                )
+                script, *argv = command[1:-2]  # no interpreter, no --run-dir
+                _assert_ran_with(cell, modules[script], argv)
+                cells += 1
+    assert cells >= 43  # the ablation's cells at least
 
 
 def _assert_ran_with(cell, module, argv):
@@ -422,36 +427,14 @@ def test_every_committed_cpu_grid_cell_ran_at_its_presets_flags():
         "mlp": (rpo_mlp, []),
     }
     cells = 0
-    for grid, preset in (
-        ("cpu", "paper"),
-        ("cpu-brax", "brax"),
-        ("cpu-tuned", "tuned"),
-        ("cpu-tuned-j2", "tuned"),
-    ):
-        for cell in sorted((root / "results" / grid).glob("[!b]*")):  # not brax_ppo-*
+    for grid, preset in (("cpu-paper", "paper"), ("cpu-brax", "brax"), ("cpu-tuned", "tuned")):
+        for cell in sorted((root / "results" / grid).iterdir()):
             model = next(name for name in models if cell.name.startswith(name + "-"))
             module, flags = models[model]
             task = cell.name[len(model) + 1 :]
             _assert_ran_with(cell, module, ["--task", task, "--preset", preset, *size, *flags])
             cells += 1
-    assert cells == 5 * 3 + 3 + 12 + 12  # the paper grid, the MLP at brax, the KANs at tuned twice
-
-
-def test_the_tuned_grid_trained_two_cells_at_a_time_has_the_same_numbers_but_its_timings():
-    """CPU_JOBS=2 (results/cpu-tuned-j2) changes how long the cells take, not what they compute."""
-    root = Path(common.__file__).parent / "results"
-    timings = {"wall_time", "sps", "compile_seconds", "train_seconds", "eval_seconds"}
-    cells = sorted(p.name for p in (root / "cpu-tuned").iterdir())
-    assert cells == sorted(p.name for p in (root / "cpu-tuned-j2").iterdir())
-    for cell in cells:
-        one, two = (
-            common.read_metrics(root / grid / cell) for grid in ("cpu-tuned", "cpu-tuned-j2")
-        )
-        assert len(one) == len(two) == 18, cell  # 6 evaluations x 3 seeds
-        for a, b in zip(one, two, strict=True):
-            assert {k: v for k, v in a.items() if k not in timings} == {
-                k: v for k, v in b.items() if k not in timings
-            }, (cell, a["env_steps"])
+    assert cells >= 5 * 3 + 3 + 12  # the paper grid, the MLP at brax, the KANs at tuned
 
 
 # A stand-in for .venv/bin/python in the grid driver below: it logs its argv, "trains" by
