@@ -117,6 +117,7 @@ STUDIES = {
             "--num-minibatches 8",
             "tuned+clip-each0.5": "--preset tuned --max-grad-norm 0.5 --clip-grads per-network",
             "tuned+policy-lr0.3": "--preset tuned --policy-lr-scale 0.3",
+            "tuned+policy-lr0.1": "--preset tuned --policy-lr-scale 0.1",
         }
     ),
     # RPO's perturbation at the tuned schedule (whose zeta is 0: the tuned grid is the
