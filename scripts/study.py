@@ -133,6 +133,8 @@ STUDIES = {
                 f"--min-std {zeta}"
                 for zeta in (0.1, 0.2, 0.05)
             },
+            # the paper's placement with its own floor (1e-3): the collapse the floor prevents
+            "tuned+zeta0.1+rollout+no-floor": "--preset tuned --zeta 0.1 --perturb rollout",
         },
         models=("trukan-fixed", "mlp", "trukan-learnable"),
     ),
