@@ -144,13 +144,14 @@ def run_commit(config: dict) -> str:
 
 
 def median_of(name: str, runs: list[Run]) -> str:
-    """The median over every chunk of every seed of a logged training metric."""
+    """The median over every chunk of every seed (and action, for a per-action metric) of a
+    logged training metric."""
     values = [r[name] for run in runs for r in run.records if r["env_steps"] > 0 and name in r]
     return f"{np.median(values):.3g}" if values else "not recorded"
 
 
 def at_the_end(name: str, runs: list[Run]) -> str:
-    """A logged training metric at each seed's last chunk, mean over the seeds."""
+    """A logged training metric at each seed's last chunk, mean over the seeds (and actions)."""
     values = []
     for run in runs:
         last = max(r["env_steps"] for r in run.records)
@@ -186,6 +187,8 @@ COLUMNS = {
     ),
     "clip": ("clip fraction (median)", lambda seeds, runs: median_of("clip_fraction", runs)),
     "entropy": ("entropy at the end", lambda seeds, runs: at_the_end("entropy", runs)),
+    "std": ("std at the end (mean over actions)", lambda seeds, runs: at_the_end("std", runs)),
+    "std-push": ("std push (median)", lambda seeds, runs: median_of("std_push", runs)),
 }
 DEFAULT_COLUMNS = ("last", "peak", "seeds", "steps", "sps", "wall", "card")
 
