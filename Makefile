@@ -20,9 +20,9 @@ lint: install
 	$(BIN)/ruff format --check .
 	$(BIN)/ruff check .
 
-# Two pytest-xdist workers, each test file one unit (tests/conftest.py says why).
+# Three pytest-xdist workers on two cores, each test file one unit (tests/conftest.py says why).
 test: install render-libs
-	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder --durations=15 tests
+	$(BIN)/python -m pytest -q -n 3 --dist loadgroup --no-loadscope-reorder --durations=15 tests
 
 # TruKAN-RPO at the paper's walk settings on FingerSpin, CPU-sized (under 10 minutes on 2
 # cores, README), then a video of the first 500 steps of one evaluation episode; the run

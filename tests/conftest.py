@@ -133,12 +133,13 @@ def cartpole():
     return env, jax.jit(env.reset), jax.jit(env.step)
 
 
-# make test runs two pytest-xdist workers with --dist loadgroup: a group is one unit of work,
+# make test runs three pytest-xdist workers with --dist loadgroup: a group is one unit of work,
 # so its module fixtures are built once, on one worker. A group is a test file, except that
 # the tests of the session's trukan_run (TruKAN's end-to-end test and test_edges' run) form
 # their own; the longest units are handed out first (--no-loadscope-reorder keeps this order).
-# Measured on fresh clones (2 cores): 37m18s in one process (856416e), 13m43s on two workers
-# (d322c55).
+# Three workers on two cores: a worker waiting on a subprocess, tracing in Python or loading a
+# cached program leaves a core idle, which the third fills (on 2 cores beside two training
+# runs: 23m40s on two workers, 21m53s on three).
 LONGEST_FIRST = [
     "test_sharding",
     "test_resilience",
