@@ -181,6 +181,10 @@ COLUMNS = {
         lambda seeds, runs: " + ".join(sorted({run_commit(r.config) for r in runs})),
     ),
     "kl": ("approx-KL (median)", lambda seeds, runs: median_of("approx_kl", runs)),
+    "kl-first": (
+        "KL after one pass (median)",
+        lambda seeds, runs: median_of("kl_first_epoch", runs),
+    ),
     "kl-last": (
         "KL after the update (median)",
         lambda seeds, runs: median_of("kl_last_epoch", runs),

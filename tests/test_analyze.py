@@ -134,23 +134,25 @@ def test_table_by_setting_gives_a_row_per_model_and_setting_with_the_asked_colum
         for i, record in enumerate(records[1:]):  # a logged KL, clip fraction and entropy
             record.update(approx_kl=kl * (i + 1), clip_fraction=0.1, entropy=float(i))
             record.update(std=[0.1 * i, 0.3 * i], std_push=[kl * i, kl])  # per action
+            record.update(kl_first_epoch=kl * (i + 1) / 10)
         common.write_metrics(run_dir, records)
     dirs = sorted(str(p) for p in (tmp_path / "study").glob("*/*"))
     rows = analyze.results_table(
         dirs,
-        columns=("last", "kl", "clip", "entropy", "std", "std-push", "commit"),
+        columns=("last", "kl", "kl-first", "clip", "entropy", "std", "std-push", "commit"),
         by_setting=True,
     ).splitlines()
     assert rows[2] == (
-        "| model, setting | last eval return | approx-KL (median) | "
+        "| model, setting | last eval return | approx-KL (median) | KL after one pass (median) | "
         "clip fraction (median) | entropy at the end | std at the end (mean over actions) | "
         "std push (median) | commit |"
     )
-    # KL over chunks 2-5 (step 1M has no training metrics here): 0.2 x (1..4), median 0.5;
+    # KL over chunks 2-5 (step 1M has no training metrics here): 0.2 x (1..4), median 0.5, a
+    # tenth of it after one pass;
     # the std's two actions at the last chunk 0.3 and 0.9; the push over chunks and actions
     # 0, kl, kl, kl, kl, kl, 2 kl, 3 kl: median kl
-    assert rows[4] == "| MLP, tuned | 70.0 | 0.5 | 0.1 | 3.00 | 0.60 | 0.2 | aaaaaaa |"
-    assert rows[5] == "| MLP, tuned+kl | 52.0 | 0.05 | 0.1 | 3.00 | 0.60 | 0.02 | bbbbbbb |"
+    assert rows[4] == "| MLP, tuned | 70.0 | 0.5 | 0.05 | 0.1 | 3.00 | 0.60 | 0.2 | aaaaaaa |"
+    assert rows[5] == "| MLP, tuned+kl | 52.0 | 0.05 | 0.005 | 0.1 | 3.00 | 0.60 | 0.02 | bbbbbbb |"
     with pytest.raises(ValueError, match="unknown column.*bogus"):
         analyze.results_table(dirs, columns=("bogus",))
 
