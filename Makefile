@@ -9,10 +9,12 @@ NOW := $(shell date +%Y%m%d-%H%M%S)
 
 install: $(STAMP)
 
+# --no-compile: what the suite imports is byte-compiled on first import; pip would compile
+# every installed file (measured beside two training runs: 1m36s-1m46s -> 54s).
 $(STAMP): requirements.txt
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -r requirements.txt
+	$(BIN)/pip install -q --no-compile -r requirements.txt
 	touch $(STAMP)
 
 # ruff: the formatter's layout and the linter's rules (pyproject.toml).
