@@ -434,7 +434,9 @@ def test_every_committed_cpu_grid_cell_ran_at_its_presets_flags():
             task = cell.name[len(model) + 1 :]
             _assert_ran_with(cell, module, ["--task", task, "--preset", preset, *size, *flags])
             cells += 1
-    assert cells >= 5 * 3 + 3 + 12  # the paper grid, the MLP at brax, the KANs at tuned
+    # the paper grid, the MLP at brax, three KANs at tuned (TruKAN-Fixed's and the MLP's tuned
+    # cells are the trust-region study's, on today's code)
+    assert cells >= 5 * 3 + 3 + 9
 
 
 # A stand-in for .venv/bin/python in the grid driver below: it logs its argv, "trains" by
