@@ -88,11 +88,11 @@ STUDIES = {
             "brax+our-widths": Only("--preset brax --widths hidden", MLP),
             "brax+our-policy-widths": Only("--preset brax --widths brax-value", MLP, POINTMASS),
             "brax+our-value-widths": Only("--preset brax --widths brax-policy", MLP, POINTMASS),
-            "tuned-tanh-mean": Only(
+            "tuned+unbounded-mean": Only(
                 "--preset tuned --no-tanh-mean", ("trukan-fixed", "trukan-learnable", "kan")
             ),
             "tuned+tanh-mean": Only("--preset tuned --tanh-mean", MLP, POINTMASS),
-            "tuned-freq-low": Only("--preset tuned --freq-init reference", SINEKAN),
+            "tuned+freq-reference": Only("--preset tuned --freq-init reference", SINEKAN),
             "tuned+freq-g": Only("--preset tuned --freq-init g", SINEKAN, POINTMASS),
             "tuned+freq-g+kl": Only(
                 "--preset tuned --freq-init g --target-kl 0.05", SINEKAN, POINTMASS
@@ -137,6 +137,18 @@ STUDIES = {
             "tuned+zeta0.1+rollout+no-floor": "--preset tuned --zeta 0.1 --perturb rollout",
         },
         models=("trukan-fixed", "mlp", "trukan-learnable"),
+    ),
+    # What drives the policy's std up on the grid's 6-D task, from tuned (its own cells are the
+    # trust-region study's tuned, RPO's z in the loss the rpo study's)
+    "std": Study(
+        {
+            "tuned+ent0": "--preset tuned --ent-coef 0",  # no entropy bonus
+            "tuned+squash": "--preset tuned --squash tanh",  # no clip: Brax PPO's squash
+            "tuned+softplus": "--preset tuned --std-param softplus",  # no upper bound
+            "tuned+raw-adv": "--preset tuned --no-normalize-advantages",
+        },
+        models=TRUKAN,
+        tasks=("WalkerWalk",),
     ),
     # What drives the humanoid's policy std up, from the humanoid defaults (the paper's
     # preset; a deterministic reset, so two eval episodes are as good as 128)
