@@ -5,6 +5,7 @@ import dataclasses
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import chex
 import numpy as np
@@ -204,6 +205,19 @@ def test_docs_check_names_a_stale_table_and_changes_nothing(tmp_path, capsys):
     assert analyze.main(["docs", str(page)]) == 0  # make tables: rewritten from the run
     assert "| KAN | 50.0 |" in page.read_text() and "| stale |" not in page.read_text()
     assert analyze.main(["docs", "--check", str(page)]) == 0
+
+
+def test_make_tables_leaves_the_committed_docs_as_they_are(capsys):
+    # every results table in the README and docs/ is what the committed runs give
+    root = Path(analyze.__file__).parent
+    pages = [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+    markers = sum(
+        bool(analyze.TABLE_START.match(line))
+        for page in pages
+        for line in page.read_text().splitlines()
+    )
+    assert markers >= 10
+    assert analyze.main(["docs", "--check", *map(str, pages)]) == 0, capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")
