@@ -148,10 +148,9 @@ def test_table_by_setting_gives_a_row_per_model_and_setting_with_the_asked_colum
         "clip fraction (median) | entropy at the end | std at the end (mean over actions) | "
         "std push (median) | commit |"
     )
-    # KL over chunks 2-5 (step 1M has no training metrics here): 0.2 x (1..4), median 0.5, a
-    # tenth of it after one pass;
-    # the std's two actions at the last chunk 0.3 and 0.9; the push over chunks and actions
-    # 0, kl, kl, kl, kl, kl, 2 kl, 3 kl: median kl
+    # KL over chunks 2-5 (step 1M has no training metrics here): 0.2 x (1..4), median 0.5, and
+    # a tenth of that after one pass. The std's two actions at the last chunk: 0.3 and 0.9. The
+    # push over chunks and actions: 0, kl, kl, kl, kl, kl, 2 kl, 3 kl, median kl.
     assert rows[4] == "| MLP, tuned | 70.0 | 0.5 | 0.05 | 0.1 | 3.00 | 0.60 | 0.2 | aaaaaaa |"
     assert rows[5] == "| MLP, tuned+kl | 52.0 | 0.05 | 0.005 | 0.1 | 3.00 | 0.60 | 0.02 | bbbbbbb |"
     with pytest.raises(ValueError, match="unknown column.*bogus"):
