@@ -136,7 +136,7 @@ STUDIES = {
             # the paper's placement with its own floor (1e-3): the collapse the floor prevents
             "tuned+zeta0.1+rollout+no-floor": "--preset tuned --zeta 0.1 --perturb rollout",
         },
-        models=("trukan-fixed", "mlp", "trukan-learnable"),
+        models=tuple(MODELS),
     ),
     # What drives the policy's std up on the grid's 6-D task, from tuned (its own cells are the
     # trust-region study's tuned, RPO's z in the loss the rpo study's)
