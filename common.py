@@ -693,9 +693,8 @@ def load_run_checkpoint(run_dir: Path, like: Any, model: str) -> tuple[Any, dict
 #   carry their help text (metadata "help", optionally "choices"), among them the core's task,
 #   preset, seed, num_seeds, total_steps, num_envs, num_eval_envs, eval_every, unroll_length,
 #   num_minibatches, accumulate, update_epochs, target_kl, episode_length, min_std, max_std,
-#   min_std_at_zeta, zeta, policy_lr_scale, hidden, learning_rate and run_dir (validate_flags
-#   checks them on the resolved config), and the properties batch_size and
-#   iterations_per_chunk;
+#   zeta, policy_lr_scale, hidden, learning_rate and run_dir (validate_flags checks them on
+#   the resolved config), and the properties batch_size and iterations_per_chunk;
 # - make_train(cfg) -> a Trainer with cfg (the resolved config), env (a VecEnv), hidden, model
 #   (its name), sizes ({policy_params, value_params, knot_params} for config.json),
 #   init(key) -> runner, train_chunk(runner) -> (runner, metrics) and evaluate(runner, key)
@@ -764,8 +763,6 @@ def validate_flags(cfg: Any) -> None:
         raise ValueError(f"--target-kl must be >= 0 (0: off), got {cfg.target_kl}")
     if cfg.policy_lr_scale <= 0:
         raise ValueError(f"--policy-lr-scale must be positive, got {cfg.policy_lr_scale}")
-    if cfg.min_std_at_zeta and not cfg.zeta > 0:
-        raise ValueError(f"--min-std-at-zeta needs --zeta > 0, got {cfg.zeta}")
     if not 0 < cfg.min_std < cfg.max_std:
         raise ValueError(f"need 0 < --min-std < --max-std, got {cfg.min_std}, {cfg.max_std}")
     if cfg.hidden is not None and cfg.hidden <= 0:

@@ -131,11 +131,10 @@ class Config:
         1.0, "the actor's learning rate is --learning-rate x this (the critic's is --learning-rate)"
     )
     tanh_mean: bool = _flag(False, "policy mean = tanh(network output), in the action range")
-    min_std: float = _flag(1e-3, "lower bound of the policy std")
-    min_std_at_zeta: bool = _flag(
-        False,
-        "the std's lower bound is zeta, whatever --min-std says: with --perturb rollout a std "
-        "that falls to about zeta collapses (docs/deviations.md)",
+    min_std: float | None = _flag(
+        None,
+        "lower bound of the policy std (default: zeta with --perturb rollout, where a std that "
+        "falls to about zeta collapses, docs/deviations.md; 1e-3 otherwise)",
     )
     max_std: float = _flag(1.0, "upper bound of the policy std (actions live in [-1, 1])")
     std_param: str = _flag(
@@ -193,12 +192,13 @@ class Config:
     )
 
     def resolved(self) -> Config:
-        """Fill the per-task defaults that were left unset (and --min-std-at-zeta's floor)."""
+        """Fill the per-task defaults that were left unset, then the std's floor."""
         defaults = TASK_DEFAULTS.get(self.task, TASK_DEFAULTS["walk"])
         filled = {k: v for k, v in defaults.items() if getattr(self, k) is None}
         cfg = dataclasses.replace(self, **filled)
-        if cfg.min_std_at_zeta:
-            cfg = dataclasses.replace(cfg, min_std=cfg.zeta)
+        if cfg.min_std is None:
+            floor = max(cfg.zeta, 1e-3) if cfg.perturb == "rollout" else 1e-3
+            cfg = dataclasses.replace(cfg, min_std=floor)
         return cfg
 
     @property

@@ -9,8 +9,8 @@
 Each cell is results/STUDY/SETTING/MODEL-TASK[-sN] (config.json, metrics.jsonl; its
 checkpoint is not committed). A finished cell is skipped, an unfinished one resumed from its
 checkpoint, so a study stopped at any point is continued by running the same command. A cell
-is one program of 3 seeds and 307,200 steps, by default at the CPU grid's size (64 envs, 16
-eval episodes every 61,440 steps). Its table:
+is one program, by default at the CPU grid's size (3 seeds, 64 envs, 16 eval episodes every
+61,440 steps, 307,200 steps). Its table:
 python analyze.py table --by-setting results/STUDY/*/*
 """
 
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import json
 import os
 import shlex
 import subprocess
@@ -26,9 +27,9 @@ from pathlib import Path
 from typing import NamedTuple
 
 ROOT = Path(__file__).resolve().parents[1]
-# The CPU grid's size: 3 seeds in one program, 64 envs, 16 eval episodes every 61,440 steps.
-GRID_SIZE = "--num-seeds 3 --num-envs 64 --num-eval-envs 16 --eval-every 61440"
-TOTAL_STEPS = 307_200
+# The CPU grid's size: 3 seeds in one program, 64 envs, 16 eval episodes every 61,440 steps,
+# 307,200 steps.
+GRID_SIZE = "--num-seeds 3 --num-envs 64 --num-eval-envs 16 --eval-every 61440 --total-steps 307200"
 TASKS = ("PointMass", "CartpoleSwingup", "WalkerWalk")
 MODELS = {
     "trukan-fixed": "rpo_trukan.py",
@@ -133,8 +134,10 @@ STUDIES = {
                 f"--min-std {zeta}"
                 for zeta in (0.1, 0.2, 0.05)
             },
-            # the paper's placement with its own floor (1e-3): the collapse the floor prevents
-            "tuned+zeta0.1+rollout+no-floor": "--preset tuned --zeta 0.1 --perturb rollout",
+            # the paper's placement with the std free to fall below zeta: the collapse the floor
+            # prevents
+            "tuned+zeta0.1+rollout+no-floor": "--preset tuned --zeta 0.1 --perturb rollout "
+            "--min-std 0.001",
         },
         models=tuple(MODELS),
     ),
@@ -150,21 +153,18 @@ STUDIES = {
         models=TRUKAN,
         tasks=("WalkerWalk",),
     ),
-    # What drives the humanoid's policy std up, from the humanoid defaults (the paper's
-    # preset; a deterministic reset, so two eval episodes are as good as 128)
-    "humanoid-std": Study(
+    # The humanoid at the paper's size on a GPU (4096 envs, 128 eval episodes, 32M steps), one
+    # seed a cell, evaluated every 2M (an evaluation costs about as much as 2M steps of training)
+    "humanoid-gpu": Study(
         {
-            "paper": "--preset paper",
-            "paper+update": "--perturb update",  # RPO's z in the loss, not in the rollout
-            "paper+zeta0": "--zeta 0",  # no perturbation: PPO
-            "paper+squash": "--squash tanh",  # Brax PPO's tanh-squashed Gaussian
-            "paper+ent0": "--ent-coef 0",  # no entropy bonus
-            "paper+raw-adv": "--no-normalize-advantages",
-            "paper+softplus": "--std-param softplus",  # no upper bound, no saturation
+            "paper": "--preset paper",  # the std floored at walk's zeta, 0.1
+            "paper+no-floor": "--preset paper --min-std 0.001",  # free to fall below zeta
+            "tuned": "--preset tuned",
+            "tuned+squash": "--preset tuned --squash tanh",  # Brax PPO's tanh-squashed Gaussian
         },
-        models=("trukan-fixed",),
+        models=TRUKAN,
         tasks=("walk",),
-        size="--num-seeds 3 --num-envs 64 --num-eval-envs 2 --eval-every 61440",
+        size="--num-seeds 1 --eval-every 2000000 --total-steps 32000000",
     ),
 }
 
@@ -178,14 +178,19 @@ def cell_command(
     size = STUDIES[study].size
     flags = setting_cells(STUDIES[study], setting)[0]
     command = [sys.executable, *shlex.split(MODELS[model]), "--task", task, *shlex.split(size)]
-    command += ["--total-steps", str(TOTAL_STEPS), "--seed", str(first_seed), *shlex.split(flags)]
+    command += ["--seed", str(first_seed), *shlex.split(flags)]
     command += ["--run-dir", str(run_dir)]
     return run_dir, command
 
 
 def finished(run_dir: Path) -> bool:
-    metrics = run_dir / "metrics.jsonl"
-    return metrics.exists() and f'"env_steps": {TOTAL_STEPS},' in metrics.read_text()
+    """Whether the cell's last record reached the total steps its config.json asks for."""
+    metrics, config = run_dir / "metrics.jsonl", run_dir / "config.json"
+    if not (metrics.exists() and config.exists()):
+        return False
+    lines = metrics.read_text().splitlines()
+    total = json.loads(config.read_text())["total_steps"]
+    return bool(lines) and json.loads(lines[-1])["env_steps"] >= total
 
 
 def train_cell(run_dir: Path, command: list[str]) -> int:

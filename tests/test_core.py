@@ -575,16 +575,19 @@ def test_std_param_maps_the_raw_output_to_a_bounded_or_a_floored_std(std_param):
 
 
 @pytest.mark.parametrize("module", [rpo_trukan, rpo_mlp])
-def test_min_std_at_zeta_floors_the_std_at_zeta_where_the_raw_output_would_take_it_lower(module):
-    cfg = module.Config(task="walk", perturb="rollout", min_std_at_zeta=True).resolved()
-    assert cfg.min_std == cfg.zeta == 0.1  # walk's zeta, whatever --min-std says
+def test_the_std_is_floored_at_zeta_with_rollout_where_the_raw_output_would_take_it_lower(module):
+    cfg = module.Config(task="walk", perturb="rollout").resolved()
+    assert cfg.min_std == cfg.zeta == 0.1  # walk's zeta
     actor = module.init_network(jax.random.PRNGKey(0), 3, 4, 8, cfg)
     last = f"layer{len(actor) - 1}"
     actor[last]["bias"] = actor[last]["bias"].at[2:].set(-30.0)  # raw std far below the floor
     std = module.policy_mean_std(actor, jax.random.normal(jax.random.PRNGKey(1), (64, 3)), cfg)[1]
     assert float(std.min()) >= 0.1 - 1e-6
-    with pytest.raises(ValueError, match="--min-std-at-zeta needs --zeta > 0"):
-        common.validate_flags(dataclasses.replace(cfg, zeta=0.0))
+    # the floor is 1e-3 where z does not score the rollout's actions, or where zeta is below it;
+    # an explicit --min-std wins
+    assert module.Config(task="walk", perturb="update").resolved().min_std == 1e-3
+    assert module.Config(task="stand", perturb="rollout", zeta=0.0).resolved().min_std == 1e-3
+    assert module.Config(task="run", perturb="rollout", min_std=0.05).resolved().min_std == 0.05
 
 
 def test_no_normalize_advantages_feeds_the_surrogate_the_raw_advantages():

@@ -107,7 +107,7 @@ def _error_line(capsys):
         (["--num-minibatches", "64", "--accumulate", "24"], "not a multiple of --accumulate 24"),
         (["--num-knots", "0"], "--order and --num-knots must be >= 1"),
         (["--target-kl", "-0.1"], "--target-kl must be >= 0 (0: off)"),
-        (["--min-std-at-zeta", "--zeta", "0"], "--min-std-at-zeta needs --zeta > 0"),
+        (["--min-std", "0"], "need 0 < --min-std < --max-std"),
         (["--head-scale", "0"], "--head-scale must be positive"),
     ],
 )
