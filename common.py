@@ -901,10 +901,12 @@ def resume_config(config_cls: type, run_dir: Path, overrides: dict) -> tuple[Any
     saved model name)."""
     saved = read_run_config(run_dir)
     names = {f.name for f in dataclasses.fields(config_cls)}
-    if saved.get("model") is None or not set(saved) - DERIVED_KEYS <= names:
+    unknown = sorted(set(saved) - DERIVED_KEYS - names)
+    if saved.get("model") is None or unknown:
         raise CheckpointError(
             f"cannot resume: {run_dir} was written by another model "
-            f"({saved.get('model')}), not by this file"
+            f"({saved.get('model')}) or an older version of this file, not by this one "
+            f"(flags this file does not have: {', '.join(unknown) or 'none'})"
         )
     cfg = config_cls(**{k: saved[k] for k in names if k in saved})
     for name, value in overrides.items():
