@@ -15,12 +15,17 @@ RUN_ID = os.environ.get("PYTEST_XDIST_TESTRUNUID", str(os.getpid()))
 CACHE = Path(tempfile.gettempdir()) / f"trukan-jax-cache-{RUN_ID}"
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(CACHE))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
-# The suite compiles many small MJX programs and runs each briefly: LLVM's cheap pipeline
-# compiles them about a quarter faster (measured on the 2-core CPU, beside a training run that
-# shared it: 488 s -> 360 s for the four end-to-end tests). Float semantics are unchanged
-# (no fast-math either way); the subprocess
-# tests inherit the flags, so both sides of each comparison compile alike.
-FAST_COMPILE = "--xla_llvm_disable_expensive_passes=true --xla_backend_optimization_level=0"
+# The suite compiles many small MJX programs and runs each briefly, so it is bound by XLA's
+# compile time. LLVM's cheap pipeline compiles them about a quarter faster (measured on the
+# 2-core CPU, beside a training run that shared it: 488 s -> 360 s for the four end-to-end
+# tests), and XLA:CPU's older loop emitters instead of its fusion emitters about twice as fast
+# again (the small CartpoleSwingup trainer's chunk: 12.2 s -> 5.6-7.9 s). Float semantics are
+# unchanged (no fast-math either way); the subprocess tests inherit the flags, so both sides
+# of each comparison compile alike.
+FAST_COMPILE = (
+    "--xla_llvm_disable_expensive_passes=true --xla_backend_optimization_level=0 "
+    "--xla_cpu_use_fusion_emitters=false"
+)
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
 
 import contextlib  # noqa: E402
