@@ -138,10 +138,6 @@ STUDIES = {
             # prevents
             "tuned+zeta0.1+rollout+no-floor": "--preset tuned --zeta 0.1 --perturb rollout "
             "--min-std 0.001",
-            # zeta 0 on today's code for the models whose tuned-grid cells are older code
-            "tuned": Only(
-                "--preset tuned --perturb update", ("trukan-learnable", "kan", "sinekan")
-            ),
         },
         models=tuple(MODELS),
     ),
