@@ -5,6 +5,7 @@
     python bench.py --trainers --brax    # also time the four trainers and Brax PPO
     python bench.py --profile            # also where the actors' time goes
     python bench.py --vs-brax --env-only # rpo_mlp.py --preset brax against brax_ppo.py, whole runs
+    python bench.py --tuned-trainers --env-only  # every model's CPU-grid training rate at tuned
 
 Prints one table and writes it as JSON (--out).
 """
@@ -267,6 +268,48 @@ def trainer_throughput(name: str, task: str, num_envs: int, unroll: int) -> dict
     return {"sps": 4 * cfg.batch_size / (time.time() - start), "compile_s": compile_seconds}
 
 
+# --tuned-trainers: every model's training rate at --preset tuned at the CPU grid's size, on
+# chunks of TUNED_ITERATIONS batches (no evaluation), 3 seeds in one program as a grid cell runs.
+TUNED_TASKS = ("PointMass", "CartpoleSwingup", "WalkerWalk")
+TUNED_ITERATIONS = 4
+
+
+def tuned_trainer_rates(tasks: tuple[str, ...], repeats: int) -> dict:
+    """task -> model -> training env steps/s (all seeds) at --preset tuned and x_mlp, the median
+    over rounds of the MLP's chunk time over the model's in the same round. Each round runs
+    every model's chunk once, in a new random order, so a noisy machine's drift hits all."""
+    results = {}
+    order = np.random.default_rng(0)
+    for task in tasks:
+        chunks = {}
+        for name, (module, overrides) in MODELS.items():
+            argv = ["--preset", "tuned", "--task", task, "--num-seeds", "3", "--num-envs", "64"]
+            cfg = common.parse_args(module.Config, argv, "", module.PRESETS)[0]
+            cfg = dataclasses.replace(cfg, **overrides).resolved()
+            cfg = dataclasses.replace(cfg, eval_every=TUNED_ITERATIONS * cfg.batch_size)
+            trainer = module.make_train(cfg)
+            runners = common.init_runners(trainer)
+            chunk = jax.jit(jax.vmap(trainer.train_chunk)).lower(runners).compile()
+            runners = jax.block_until_ready(chunk(runners)[0])  # warm, and past the first batch
+            chunks[name] = (chunk, runners, cfg.num_seeds * TUNED_ITERATIONS * cfg.batch_size)
+        seconds = {name: [] for name in chunks}
+        for _ in range(repeats):
+            for name in order.permutation(list(chunks)):
+                chunk, runners, steps = chunks[name]
+                start = time.perf_counter()
+                jax.block_until_ready(chunk(runners))
+                seconds[name].append(time.perf_counter() - start)
+        mlp = np.array(seconds["MLP"])
+        results[task] = {
+            name: {
+                "sps": float(chunks[name][2] / np.median(times)),
+                "x_mlp_rate": float(np.median(mlp / np.array(times))),
+            }
+            for name, times in seconds.items()
+        }
+    return results
+
+
 def trainer_phases(task: str, num_envs: int, unroll: int, repeats: int) -> dict:
     """Where TruKAN-Fixed's time goes: one rollout + GAE, one update (all epochs), one eval."""
     trainer = rpo_trukan.make_train(
@@ -418,6 +461,11 @@ def print_table(report: dict) -> None:
             f"{vs['ours']['wall_s']:.0f} s and {vs['brax_ppo']['wall_s']:.0f} s "
             f"({vs['wall_ratio']:.2f}x the time)"
         )
+    for task, rates in report.get("tuned_trainers", {}).items():
+        cells = ", ".join(
+            f"{name} {r['sps']:,.0f} ({r['x_mlp_rate']:.2f}x)" for name, r in rates.items()
+        )
+        print(f"--preset tuned on {task}, steps/s (x the MLP's rate): {cells}")
     if "phases" in report:
         ph = report["phases"]
         learn_share = ph["learn_ms"] / (ph["collect_ms"] + ph["learn_ms"])
@@ -459,6 +507,12 @@ def main(argv=None) -> int:
         action="store_true",
         help="rpo_mlp.py --preset brax against brax_ppo.py, whole runs one after the other "
         f"({VS_BRAX_TASK}, 64 envs, 307,200 steps, one seed)",
+    )
+    parser.add_argument(
+        "--tuned-trainers",
+        action="store_true",
+        help="every model's training steps/s at --preset tuned on the CPU grid's tasks and size, "
+        "in turns, against the MLP's",
     )
     parser.add_argument("--tiny", action="store_true", help="CPU smoke size (8 envs, batch 256)")
     parser.add_argument(
@@ -510,6 +564,9 @@ def main(argv=None) -> int:
         sections.update(trainers)
     if args.vs_brax:
         sections["vs_brax"] = versus_brax
+    if args.tuned_trainers:
+        tasks = TUNED_TASKS[:1] if args.tiny else TUNED_TASKS
+        sections["tuned_trainers"] = lambda: tuned_trainer_rates(tasks, args.repeats)
     sections["env_only_lockstep"] = lambda: env_only(
         args.task, args.num_envs, args.unroll, args.repeats, False
     )

@@ -52,6 +52,33 @@ def test_bspline_basis_matches_scipy_inside_and_outside_the_grid():
     assert (ours[np.abs(x) >= 1 + 3 * 0.4] == 0).all()
 
 
+def test_kan_layer_matches_its_spline_sum_written_as_an_einsum():
+    # apply_layer contracts a flattened basis in one matmul; the einsum over (I, O, F) is the
+    # formula as written, and the two agree to float rounding in values and in every gradient
+    cfg = KAN_CFG
+    layer = rpo_kan.init_layer(jax.random.PRNGKey(0), 7, 5, cfg)
+    layer["spline_weight"] = jax.random.normal(jax.random.PRNGKey(1), layer["spline_weight"].shape)
+    x = 1.5 * jax.random.normal(jax.random.PRNGKey(2), (64, 7))
+
+    def einsum_layer(layer, x):
+        bases = rpo_kan.bspline_basis(x, rpo_kan.spline_grid(cfg), cfg.order)
+        weights = layer["spline_weight"] * layer["spline_scaler"][..., None]
+        return jax.nn.silu(x) @ layer["base_weight"] + jnp.einsum("bif,iof->bo", bases, weights)
+
+    def loss(apply):
+        return jax.grad(lambda layer, x: (apply(layer, x) ** 2).sum(), argnums=(0, 1))
+
+    ours = rpo_kan.apply_layer(layer, x, cfg)
+    chex.assert_trees_all_close(ours, einsum_layer(layer, x), atol=1e-5, rtol=1e-5)
+    chex.assert_trees_all_close(
+        loss(lambda layer, x: rpo_kan.apply_layer(layer, x, cfg))(layer, x),
+        loss(einsum_layer)(layer, x),
+        atol=1e-5,
+        rtol=1e-5,
+    )
+    assert float(jnp.abs(ours).max()) > 1.0  # the splines, not only the SiLU branch, contribute
+
+
 def test_kan_layer_far_off_grid_is_finite_and_the_silu_branch_keeps_gradient():
     cfg = KAN_CFG
     layer = rpo_kan.init_layer(jax.random.PRNGKey(0), 3, 2, cfg)

@@ -64,3 +64,13 @@ def test_vs_brax_compares_the_training_rate_and_the_wall_time_of_both_runs(tmp_p
     # ours: 2000 and 4000 steps/s, median 3000
     assert bench.run_summary(ours, 60.0) == {"train_sps": 3000.0, "wall_s": 60.0}
     assert bench.run_summary(brax, 90.0) == {"train_sps": 1000.0, "wall_s": 90.0}
+
+
+def test_tuned_trainers_rate_each_model_against_the_mlp_in_turns(monkeypatch):
+    # two of the models, one batch per chunk: the section's shape, not its speed
+    monkeypatch.setattr(bench, "MODELS", {k: bench.MODELS[k] for k in ("TruKAN-Fixed", "MLP")})
+    monkeypatch.setattr(bench, "TUNED_ITERATIONS", 1)
+    rates = bench.tuned_trainer_rates(("PointMass",), repeats=2)
+    assert set(rates) == {"PointMass"} and set(rates["PointMass"]) == {"TruKAN-Fixed", "MLP"}
+    assert rates["PointMass"]["MLP"]["x_mlp_rate"] == 1.0
+    assert all(row["sps"] > 0 and row["x_mlp_rate"] > 0 for row in rates["PointMass"].values())
