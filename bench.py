@@ -369,30 +369,36 @@ VS_BRAX_SIZE = ["--num-envs", "64", "--num-eval-envs", "16", "--total-steps", "3
                 "--eval-every", "307200", "--seed", "0"]  # fmt: skip
 
 
-def versus_brax() -> dict:
-    """rpo_mlp.py --preset brax and brax_ppo.py one after the other on VS_BRAX_TASK: each
-    run's training env steps/s and wall time, and ours over Brax PPO's."""
+def versus_brax(repeats: int) -> dict:
+    """rpo_mlp.py --preset brax and brax_ppo.py one after the other on VS_BRAX_TASK, `repeats`
+    pairs: each run's training env steps/s and wall time, and the median over pairs of ours
+    over Brax PPO's (single pairs on a shared 2-core VM differ by a fifth)."""
     root = Path(__file__).resolve().parent
     commands = {
         "ours": [sys.executable, "rpo_mlp.py", "--preset", "brax"],
         "brax_ppo": [sys.executable, "brax_ppo.py"],
     }
-    runs = {}
+    pairs = []
     with tempfile.TemporaryDirectory() as tmp:
-        for name, command in commands.items():
-            run_dir = Path(tmp) / name
-            start = time.time()
-            subprocess.run(
-                [*command, "--task", VS_BRAX_TASK, *VS_BRAX_SIZE, "--run-dir", str(run_dir)],
-                cwd=root,
-                check=True,
-                stdout=subprocess.DEVNULL,
-            )
-            runs[name] = run_summary(run_dir, time.time() - start)
+        for pair in range(repeats):
+            runs = {}
+            for name, command in commands.items():
+                run_dir = Path(tmp) / f"{name}-{pair}"
+                start = time.time()
+                subprocess.run(
+                    [*command, "--task", VS_BRAX_TASK, *VS_BRAX_SIZE, "--run-dir", str(run_dir)],
+                    cwd=root,
+                    check=True,
+                    stdout=subprocess.DEVNULL,
+                )
+                runs[name] = run_summary(run_dir, time.time() - start)
+            runs["sps_ratio"] = runs["ours"]["train_sps"] / runs["brax_ppo"]["train_sps"]
+            runs["wall_ratio"] = runs["ours"]["wall_s"] / runs["brax_ppo"]["wall_s"]
+            pairs.append(runs)
     return {
-        **runs,
-        "sps_ratio": runs["ours"]["train_sps"] / runs["brax_ppo"]["train_sps"],
-        "wall_ratio": runs["ours"]["wall_s"] / runs["brax_ppo"]["wall_s"],
+        "pairs": pairs,
+        "sps_ratio": statistics.median(p["sps_ratio"] for p in pairs),
+        "wall_ratio": statistics.median(p["wall_ratio"] for p in pairs),
     }
 
 
@@ -454,12 +460,17 @@ def print_table(report: dict) -> None:
         )
     if "vs_brax" in report:
         vs = report["vs_brax"]
+        for pair in vs["pairs"]:
+            print(
+                f"{VS_BRAX_TASK} at 64 envs, 307,200 steps: rpo_mlp.py --preset brax trains at "
+                f"{pair['ours']['train_sps']:,.0f} env steps/s, brax_ppo.py at "
+                f"{pair['brax_ppo']['train_sps']:,.0f} ({pair['sps_ratio']:.2f}x); whole runs "
+                f"{pair['ours']['wall_s']:.0f} s and {pair['brax_ppo']['wall_s']:.0f} s "
+                f"({pair['wall_ratio']:.2f}x the time)"
+            )
         print(
-            f"{VS_BRAX_TASK} at 64 envs, 307,200 steps: rpo_mlp.py --preset brax trains at "
-            f"{vs['ours']['train_sps']:,.0f} env steps/s, brax_ppo.py at "
-            f"{vs['brax_ppo']['train_sps']:,.0f} ({vs['sps_ratio']:.2f}x); whole runs "
-            f"{vs['ours']['wall_s']:.0f} s and {vs['brax_ppo']['wall_s']:.0f} s "
-            f"({vs['wall_ratio']:.2f}x the time)"
+            f"median over {len(vs['pairs'])} pairs: {vs['sps_ratio']:.2f}x Brax PPO's training "
+            f"rate, {vs['wall_ratio']:.2f}x its wall time"
         )
     for task, rates in report.get("tuned_trainers", {}).items():
         cells = ", ".join(
@@ -506,7 +517,7 @@ def main(argv=None) -> int:
         "--vs-brax",
         action="store_true",
         help="rpo_mlp.py --preset brax against brax_ppo.py, whole runs one after the other "
-        f"({VS_BRAX_TASK}, 64 envs, 307,200 steps, one seed)",
+        f"({VS_BRAX_TASK}, 64 envs, 307,200 steps, one seed), --repeats pairs",
     )
     parser.add_argument(
         "--tuned-trainers",
@@ -563,7 +574,7 @@ def main(argv=None) -> int:
         )
         sections.update(trainers)
     if args.vs_brax:
-        sections["vs_brax"] = versus_brax
+        sections["vs_brax"] = lambda: versus_brax(args.repeats)
     if args.tuned_trainers:
         tasks = TUNED_TASKS[:1] if args.tiny else TUNED_TASKS
         sections["tuned_trainers"] = lambda: tuned_trainer_rates(tasks, args.repeats)
