@@ -10,6 +10,7 @@ their network.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import sys
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -232,6 +233,7 @@ def spline_grid(cfg: Config) -> jax.Array:
     return cfg.grid_low + step * jnp.arange(-cfg.order, cfg.grid + cfg.order + 1)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
 def bspline_basis(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
     """B-splines on uniform knots: x (B, I), knots (T,) equally spaced -> (B, I, T - order - 1).
 
@@ -239,21 +241,66 @@ def bspline_basis(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
     only on f, x's place in its knot interval. So the Cox-de Boor recursion runs on those
     order + 1 values, not on all T - 1 splines (whose divisions and masks dominated the
     layer's backward pass), and spline j takes the value whose index is cell - j. Every
-    basis function is zero (value and gradient) outside [knots[0], knots[-1]).
+    basis function is zero (value and gradient) outside [knots[0], knots[-1]). The gradient
+    is hand-written (bspline_basis_vjp); the knots are constants.
     """
+    cell, values, _ = nonzero_splines(x, knots, order)
+    return place_splines(cell, values, len(knots) - order - 1)
+
+
+def nonzero_splines(x: jax.Array, knots: jax.Array, order: int):
+    """(cell, values, slopes): x's knot interval (B, I) and, for r = 0..order, the value and
+    the slope d/dx of spline cell - r, the order + 1 splines nonzero there. On uniform knots
+    of spacing h a spline's slope is (B_j^{k-1} - B_{j+1}^{k-1}) / h, from the recursion's
+    last step."""
     step = knots[1] - knots[0]
     cell = jnp.floor((x - knots[0]) / step).astype(jnp.int32)
     f = (x - knots[jnp.clip(cell, 0, len(knots) - 1)]) / step  # in [0, 1) inside the grid
     values = [jnp.ones_like(f)]  # degree 0: the one spline of this interval
     for p in range(1, order + 1):  # degree p from p - 1: N_{cell-r} for r = 0..p
+        lower = values
         values = [
-            ((f + r) * values[r] if r < p else 0.0)
-            + ((p + 1 - r - f) * values[r - 1] if r > 0 else 0.0)
+            ((f + r) * lower[r] if r < p else 0.0)
+            + ((p + 1 - r - f) * lower[r - 1] if r > 0 else 0.0)
             for r in range(p + 1)
         ]
         values = [v / p for v in values]
-    offset = cell[..., None] - jnp.arange(len(knots) - order - 1)  # (B, I, F)
-    return sum(jnp.where(offset == r, v[..., None], 0.0) for r, v in enumerate(values))
+    slopes = [  # lower[r] is spline cell - r of degree order - 1, zero past its ends
+        ((lower[r] if r < order else 0.0) - (lower[r - 1] if r > 0 else 0.0)) / step
+        for r in range(order + 1)
+    ]
+    return cell, values, slopes
+
+
+def place_splines(cell: jax.Array, local: list, num_basis: int) -> jax.Array:
+    """The order + 1 local values of each x into their splines' slots (B, I, F), zeros
+    elsewhere: spline j holds the value whose index is cell - j."""
+    offset = cell[..., None] - jnp.arange(num_basis)
+    return sum(jnp.where(offset == r, v[..., None], 0.0) for r, v in enumerate(local))
+
+
+def bspline_basis_fwd(x, knots, order):
+    return bspline_basis(x, knots, order), (x, knots)
+
+
+def bspline_basis_vjp(order, residuals, cotangent):
+    """dL/dx = sum_r slope_r dL/dB_{cell-r}: each x's order + 1 cotangents picked by index.
+    Autodiff of the forward's placement instead copies the whole (B, I, F) cotangent once per
+    local spline, masked, which made KAN's forward + backward 3x slower (docs/performance.md).
+    """
+    x, knots = residuals
+    cell, _, slopes = nonzero_splines(x, knots, order)
+    num_basis = cotangent.shape[-1]
+    grad = jnp.zeros_like(x)
+    for r, slope in enumerate(slopes):
+        index = cell - r
+        inside = (index >= 0) & (index < num_basis)
+        picked = jnp.take_along_axis(cotangent, jnp.clip(index, 0, num_basis - 1)[..., None], -1)
+        grad = grad + jnp.where(inside, picked[..., 0], 0.0) * slope
+    return grad, jnp.zeros_like(knots)
+
+
+bspline_basis.defvjp(bspline_basis_fwd, bspline_basis_vjp)
 
 
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:

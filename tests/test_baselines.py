@@ -52,6 +52,41 @@ def test_bspline_basis_matches_scipy_inside_and_outside_the_grid():
     assert (ours[np.abs(x) >= 1 + 3 * 0.4] == 0).all()
 
 
+def test_bspline_basis_gradient_matches_scipys_derivative_and_plain_autodiff():
+    # the hand-written VJP against scipy's spline derivatives (float64) and against autodiff
+    # of the same forward without it, inside the grid, across it and far outside. The knots in
+    # float64: float32's are uneven by 1e-7, which the uniform-grid slope turns into 3e-6
+    with jax.enable_x64(True):
+        knots = np.asarray(rpo_kan.spline_grid(KAN_CFG))
+    rng = np.random.default_rng(1)
+    x = np.concatenate([rng.uniform(-1, 1, 300), rng.uniform(-3, 3, 300), [-50.0, 50.0]])
+    x = x.reshape(-1, 2)
+    weights = rng.normal(size=x.shape + (8,))  # dL/dB for L = sum(weights * B(x))
+    derivatives = np.stack(
+        [
+            np.nan_to_num(
+                BSpline.basis_element(knots[j : j + 5], extrapolate=False).derivative()(x)
+            )
+            for j in range(8)
+        ],
+        -1,
+    )
+    reference = (weights * derivatives).sum(-1)
+    with jax.enable_x64(True):
+        grid, w = jnp.asarray(knots), jnp.asarray(weights)
+        ours = jax.grad(lambda x: (w * rpo_kan.bspline_basis(x, grid, 3)).sum())(jnp.asarray(x))
+
+        def unassisted(x):  # the same forward, differentiated by autodiff
+            cell, values, _ = rpo_kan.nonzero_splines(x, grid, 3)
+            return (w * rpo_kan.place_splines(cell, values, 8)).sum()
+
+        plain = jax.grad(unassisted)(jnp.asarray(x))
+    np.testing.assert_allclose(ours, reference, atol=1e-9)
+    chex.assert_trees_all_close(ours, plain, atol=1e-9)
+    assert (np.asarray(ours)[np.abs(x) >= 1 + 3 * 0.4] == 0).all()
+    assert np.abs(reference).max() > 1.0  # the slopes are not all near zero
+
+
 def test_kan_layer_matches_its_spline_sum_written_as_an_einsum():
     # apply_layer contracts a flattened basis in one matmul; the einsum over (I, O, F) is the
     # formula as written, and the two agree to float rounding in values and in every gradient
