@@ -149,6 +149,19 @@ def network_cost(batch: int, repeats: int) -> dict:
     )
 
 
+def seconds_in_turns(calls: dict, rounds: int, order: np.random.Generator) -> dict:
+    """name -> the seconds of each of `rounds` calls of calls[name](), taken in turns: every
+    round calls each once, in a new random order, so that no call always follows another and
+    the drift of a noisy machine hits all alike."""
+    seconds = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name in order.permutation(list(calls)):
+            start = time.perf_counter()
+            jax.block_until_ready(calls[name]())
+            seconds[name].append(time.perf_counter() - start)
+    return seconds
+
+
 def interleaved_ms(fns: dict, batch: int, repeats: int, info: dict, yardstick: str) -> dict:
     """name -> (fn, params), each fn(params, x) on one batch x: compiled, then timed in turns
     within every repeat (round robin, in a new random order each round), so that the drift of
@@ -156,13 +169,9 @@ def interleaved_ms(fns: dict, batch: int, repeats: int, info: dict, yardstick: s
     over repeats of its time over the yardstick's time in the same repeat (x_mlp)."""
     x = jax.random.normal(jax.random.PRNGKey(0), (batch, 67))
     compiled = {name: jax.jit(fn).lower(params, x).compile() for name, (fn, params) in fns.items()}
-    seconds = {name: [] for name in fns}
-    order = np.random.default_rng(0)
-    for _ in range(repeats + 1):  # the first round warms up and is dropped
-        for name in order.permutation(list(compiled)):  # no network always follows another
-            start = time.perf_counter()
-            jax.block_until_ready(compiled[name](fns[name][1], x))
-            seconds[name].append(time.perf_counter() - start)
+    calls = {name: functools.partial(compiled[name], fns[name][1], x) for name in fns}
+    # the first round warms up and is dropped
+    seconds = seconds_in_turns(calls, repeats + 1, np.random.default_rng(0))
     reference = np.array(seconds[yardstick][1:])
     results = {}
     for name, times in seconds.items():
@@ -275,13 +284,13 @@ TUNED_ITERATIONS = 4
 
 
 def tuned_trainer_rates(tasks: tuple[str, ...], repeats: int) -> dict:
-    """task -> model -> training env steps/s (all seeds) at --preset tuned and x_mlp, the median
-    over rounds of the MLP's chunk time over the model's in the same round. Each round runs
-    every model's chunk once, in a new random order, so a noisy machine's drift hits all."""
+    """task -> model -> training env steps/s (all seeds) at --preset tuned and x_mlp_rate, the
+    median over rounds of the MLP's chunk time over the model's in the same round (the chunks
+    taken in turns, seconds_in_turns)."""
     results = {}
     order = np.random.default_rng(0)
     for task in tasks:
-        chunks = {}
+        calls, steps = {}, {}
         for name, (module, overrides) in MODELS.items():
             argv = ["--preset", "tuned", "--task", task, "--num-seeds", "3", "--num-envs", "64"]
             cfg = common.parse_args(module.Config, argv, "", module.PRESETS)[0]
@@ -291,18 +300,13 @@ def tuned_trainer_rates(tasks: tuple[str, ...], repeats: int) -> dict:
             runners = common.init_runners(trainer)
             chunk = jax.jit(jax.vmap(trainer.train_chunk)).lower(runners).compile()
             runners = jax.block_until_ready(chunk(runners)[0])  # warm, and past the first batch
-            chunks[name] = (chunk, runners, cfg.num_seeds * TUNED_ITERATIONS * cfg.batch_size)
-        seconds = {name: [] for name in chunks}
-        for _ in range(repeats):
-            for name in order.permutation(list(chunks)):
-                chunk, runners, steps = chunks[name]
-                start = time.perf_counter()
-                jax.block_until_ready(chunk(runners))
-                seconds[name].append(time.perf_counter() - start)
+            calls[name] = functools.partial(chunk, runners)
+            steps[name] = cfg.num_seeds * TUNED_ITERATIONS * cfg.batch_size
+        seconds = seconds_in_turns(calls, repeats, order)
         mlp = np.array(seconds["MLP"])
         results[task] = {
             name: {
-                "sps": float(chunks[name][2] / np.median(times)),
+                "sps": float(steps[name] / np.median(times)),
                 "x_mlp_rate": float(np.median(mlp / np.array(times))),
             }
             for name, times in seconds.items()
