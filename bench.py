@@ -201,8 +201,9 @@ def network_profile(batch: int, repeats: int) -> dict:
     replaced on a copy of its module: SineKAN with XLA's sin (jnp.sin), with its sine replaced
     by its argument, with its frequencies' gradient stopped; TruKAN-Fixed without LayerNorm,
     with its basis built in the layout (B, I, k+K) and transposed, and with its x^0 terms
-    contracted as a column of ones in the basis instead of added to the bias."""
-    with_sin, without_sine, fixed_freq, edge_major, ones_column = (
+    contracted as a column of ones in the basis instead of added to the bias; TruKAN-Learnable
+    with its knots' gradient stopped (at the paper's and at --preset tuned's network flags)."""
+    with_sin, without_sine, fixed_freq, edge_major, ones_column, frozen_knots = (
         module_copy(module, tag)
         for module, tag in (
             (rpo_sinekan, "sin"),
@@ -210,6 +211,7 @@ def network_profile(batch: int, repeats: int) -> dict:
             (rpo_sinekan, "freq"),
             (rpo_trukan, "bif"),
             (rpo_trukan, "ones"),
+            (rpo_trukan, "knots"),
         )
     )
     with_sin.sine = jnp.sin
@@ -221,6 +223,9 @@ def network_profile(batch: int, repeats: int) -> dict:
         x, knots, order
     )[..., 1:].transpose(0, 2, 1)
     ones_column.apply_layer = layer_with_a_column_of_ones
+    frozen_knots.layer_knots = lambda layer, cfg: jax.lax.stop_gradient(
+        rpo_trukan.layer_knots(layer, cfg)
+    )
     nets = {"MLP h=180 ->42": actor(rpo_mlp, {}, 42, 180)}
     nets.update(
         {
@@ -233,6 +238,7 @@ def network_profile(batch: int, repeats: int) -> dict:
     for name, (params, apply, _) in nets.items():
         fns[name] = (loss_gradient(apply), params)
         fns[f"{name}, forward only"] = (apply, params)
+    tuned = rpo_trukan.PRESETS["tuned"]
     for name, module, overrides in (
         ("SineKAN, jnp.sin", with_sin, {}),
         ("SineKAN, sine -> argument", without_sine, {}),
@@ -240,6 +246,13 @@ def network_profile(batch: int, repeats: int) -> dict:
         ("TruKAN-Fixed, no LayerNorm", rpo_trukan, {"norm": "none"}),
         ("TruKAN-Fixed, basis (B, I, k+K) transposed", edge_major, {}),
         ("TruKAN-Fixed, x^0 as a column of ones", ones_column, {}),
+        ("TruKAN-Learnable, tuned", rpo_trukan, {**tuned, "learnable_knots": True}),
+        ("TruKAN-Learnable, knots' gradient stopped", frozen_knots, {"learnable_knots": True}),
+        (
+            "TruKAN-Learnable, tuned, knots' gradient stopped",
+            frozen_knots,
+            {**tuned, "learnable_knots": True},
+        ),
     ):
         params, apply, _ = actor(module, overrides)
         fns[name] = (loss_gradient(apply), params)

@@ -35,6 +35,7 @@ def test_bench_tiny_writes_every_section(tmp_path, capsys):
         "TruKAN-Fixed, no LayerNorm",
         "TruKAN-Fixed, x^0 as a column of ones",
         "KAN, forward only",
+        "TruKAN-Learnable, tuned, knots' gradient stopped",
     } <= set(profile) and profile["MLP h=180 ->42"]["x_mlp"] == 1.0
     assert bench.rpo_sinekan.sine is not jax.numpy.sin  # the profile's variants are copies
     table = capsys.readouterr().out
