@@ -291,19 +291,53 @@ def trainer_throughput(name: str, task: str, num_envs: int, unroll: int) -> dict
 
 
 # --tuned-trainers: every model's training rate at --preset tuned at the CPU grid's size, on
-# chunks of TUNED_ITERATIONS batches (no evaluation), 3 seeds in one program as a grid cell runs.
+# chunks of TUNED_ITERATIONS batches (no evaluation), 3 seeds in one program as a grid cell runs,
+# and its networks' cost there: NETWORK_PASSES forward + backward passes per program, timed in
+# NETWORK_ROUNDS turns.
 TUNED_TASKS = ("PointMass", "CartpoleSwingup", "WalkerWalk")
 TUNED_ITERATIONS = 4
+NETWORK_PASSES = 10
+NETWORK_ROUNDS = 20
+
+
+def update_network_passes(module, trainer, params: dict):
+    """A call of NETWORK_PASSES forward + backward passes of the actor and the critic on one of
+    the trainer's minibatches (random observations), vmapped over the seeds of `params`, in a
+    lax.scan as the update runs them: one program, its buffers allocated once. (Timed one pass
+    per call instead, a pass cost up to twice as much on PointMass, the KANs' most: each call's
+    fresh buffers.)"""
+    cfg = trainer.cfg
+    apply = functools.partial(module.apply_network, cfg=cfg)
+
+    def loss(net, obs):
+        return (apply(net["actor"], obs) ** 2).mean() + (apply(net["critic"], obs) ** 2).mean()
+
+    gradients = jax.vmap(jax.grad(loss))
+
+    def passes(params, obs):
+        def one_pass(carry, _):
+            grads = gradients(params, obs + carry)
+            # a carry that depends on the gradients, so that no pass is hoisted out of the loop
+            total = sum(jnp.sum(leaf) for leaf in jax.tree_util.tree_leaves(grads))
+            return carry + 1e-30 * total, None
+
+        return jax.lax.scan(one_pass, jnp.zeros(()), None, length=NETWORK_PASSES)[0]
+
+    seeds = jax.tree_util.tree_leaves(params)[0].shape[0]
+    minibatch = cfg.batch_size // cfg.num_minibatches
+    obs = jax.random.normal(jax.random.PRNGKey(0), (seeds, minibatch, trainer.env.obs_size))
+    return functools.partial(jax.jit(passes).lower(params, obs).compile(), params, obs)
 
 
 def tuned_trainer_rates(tasks: tuple[str, ...], repeats: int) -> dict:
     """task -> model -> training env steps/s (all seeds) at --preset tuned and x_mlp_rate, the
     median over rounds of the MLP's chunk time over the model's in the same round (the chunks
-    taken in turns, seconds_in_turns)."""
+    taken in turns, seconds_in_turns); net_ms, the networks' forward + backward per minibatch
+    (update_network_passes), and net_x_mlp, the median over rounds of its time over the MLP's."""
     results = {}
     order = np.random.default_rng(0)
     for task in tasks:
-        calls, steps = {}, {}
+        calls, steps, network_calls = {}, {}, {}
         for name, (module, overrides) in MODELS.items():
             argv = ["--preset", "tuned", "--task", task, "--num-seeds", "3", "--num-envs", "64"]
             cfg = common.parse_args(module.Config, argv, "", module.PRESETS)[0]
@@ -315,12 +349,17 @@ def tuned_trainer_rates(tasks: tuple[str, ...], repeats: int) -> dict:
             runners = jax.block_until_ready(chunk(runners)[0])  # warm, and past the first batch
             calls[name] = functools.partial(chunk, runners)
             steps[name] = cfg.num_seeds * TUNED_ITERATIONS * cfg.batch_size
+            network_calls[name] = update_network_passes(module, trainer, runners.params)
         seconds = seconds_in_turns(calls, repeats, order)
-        mlp = np.array(seconds["MLP"])
+        seconds_in_turns(network_calls, 1, order)  # warm-up round, dropped
+        network_seconds = seconds_in_turns(network_calls, NETWORK_ROUNDS, order)
+        mlp, mlp_network = np.array(seconds["MLP"]), np.array(network_seconds["MLP"])
         results[task] = {
             name: {
                 "sps": float(steps[name] / np.median(times)),
                 "x_mlp_rate": float(np.median(mlp / np.array(times))),
+                "net_ms": float(1e3 * np.median(network_seconds[name]) / NETWORK_PASSES),
+                "net_x_mlp": float(np.median(np.array(network_seconds[name]) / mlp_network)),
             }
             for name, times in seconds.items()
         }
@@ -494,6 +533,10 @@ def print_table(report: dict) -> None:
             f"{name} {r['sps']:,.0f} ({r['x_mlp_rate']:.2f}x)" for name, r in rates.items()
         )
         print(f"--preset tuned on {task}, steps/s (x the MLP's rate): {cells}")
+        cells = ", ".join(
+            f"{name} {r['net_ms']:.2f} ({r['net_x_mlp']:.2f}x)" for name, r in rates.items()
+        )
+        print(f"--preset tuned on {task}, networks' ms per minibatch (x the MLP's): {cells}")
     if "phases" in report:
         ph = report["phases"]
         learn_share = ph["learn_ms"] / (ph["collect_ms"] + ph["learn_ms"])

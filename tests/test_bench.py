@@ -75,3 +75,5 @@ def test_tuned_trainers_rate_each_model_against_the_mlp_in_turns(monkeypatch):
     assert set(rates) == {"PointMass"} and set(rates["PointMass"]) == {"TruKAN-Fixed", "MLP"}
     assert rates["PointMass"]["MLP"]["x_mlp_rate"] == 1.0
     assert all(row["sps"] > 0 and row["x_mlp_rate"] > 0 for row in rates["PointMass"].values())
+    assert rates["PointMass"]["MLP"]["net_x_mlp"] == 1.0
+    assert all(row["net_ms"] > 0 for row in rates["PointMass"].values())
