@@ -10,6 +10,7 @@ their network.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import sys
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -262,15 +263,40 @@ def powers_of(x: jax.Array, order: int) -> list[jax.Array]:
     return terms
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
 def shared_basis_by_term(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:
     """x (B, I), knots (I, K) -> [x^1..x^k, relu(x - t_j)^k] stacked (B, k+K, I), the basis
     without its x^0 term: that term's coefficients only add a constant to each output, which
     apply_layer adds to the bias. (A column of ones in the stack made XLA's CPU backend
     materialise it and copy the whole stack: the layer's forward and backward took 1.8x as
     long, docs/performance.md.) With the inputs innermost the terms and their gradient
-    vectorise on the CPU."""
+    vectorise on the CPU. Its gradient is shared_basis_vjp."""
     truncated = [jax.nn.relu(x - knots[:, j]) ** order for j in range(knots.shape[1])]
     return jnp.stack(powers_of(x, order)[1:] + truncated, axis=1)
+
+
+def shared_basis_fwd(x, knots, order):
+    return shared_basis_by_term(x, knots, order), (x, knots)
+
+
+def shared_basis_vjp(order, residuals, cotangent):
+    """d/dx x^d = d x^(d-1), d/dx (x - t)_+^k = k (x - t)_+^(k-1) = -d/dt (x - t)_+^k. The
+    knots' gradient sums the truncated terms' slopes times their cotangents over the batch as
+    one reduction of the stacked (B, K, I) products: autodiff made one reduction per knot, and
+    on the CPU those small kernels cost TruKAN-Learnable's update more (docs/performance.md)."""
+    x, knots = residuals
+    powers = powers_of(x, order - 1)
+    grad_x = sum((d + 1) * powers[d] * cotangent[:, d] for d in range(order))
+    slopes = [  # relu's slope is 0 at 0, as autodiff's; the where also serves order 1
+        jnp.where(x > knots[:, j], order * (x - knots[:, j]) ** (order - 1), 0.0)
+        for j in range(knots.shape[1])
+    ]
+    terms = [slope * cotangent[:, order + j] for j, slope in enumerate(slopes)]
+    grad_knots = -jnp.stack(terms, axis=1).sum(0).T
+    return grad_x + sum(terms), grad_knots
+
+
+shared_basis_by_term.defvjp(shared_basis_fwd, shared_basis_vjp)
 
 
 def truncated_terms(x: jax.Array, knots: jax.Array, order: int) -> jax.Array:

@@ -47,6 +47,36 @@ def test_basis_matches_a_direct_numpy_evaluation_shared_and_per_output():
             )
 
 
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_shared_basis_gradient_matches_its_formula_and_plain_autodiff(order):
+    # the hand-written VJP against the derivatives written in numpy and against autodiff of
+    # the same forward without it, for x and the knots; order 1's slope is a step, and x on
+    # a knot gets relu's slope there, 0
+    rng = np.random.default_rng(1)
+    knots = np.sort(rng.uniform(-1, 1, (4, 5)), -1)
+    x = rng.uniform(-2, 2, (64, 4))
+    x[0] = knots[:, 2]
+    weights = rng.normal(size=(64, order + 5, 4))  # dL/dbasis for L = sum(weights * basis)
+    shifted = np.maximum(x[:, None, :] - knots.T[None], 0.0)  # (B, K, I)
+    slopes = np.where(shifted > 0, order * shifted ** (order - 1), 0.0)
+    powers = np.stack([(d + 1) * x**d for d in range(order)], 1)
+    reference_x = (weights[:, :order] * powers).sum(1) + (weights[:, order:] * slopes).sum(1)
+    reference_knots = -(weights[:, order:] * slopes).sum(0).T
+
+    def plain_basis(x, knots):
+        truncated = [jax.nn.relu(x - knots[:, j]) ** order for j in range(5)]
+        return jnp.stack(R.powers_of(x, order)[1:] + truncated, axis=1)
+
+    with jax.enable_x64(True):
+        w = jnp.asarray(weights)
+        args = (jnp.asarray(x), jnp.asarray(knots))
+        ours = jax.grad(lambda x, t: (w * R.shared_basis_by_term(x, t, order)).sum(), (0, 1))(*args)
+        plain = jax.grad(lambda x, t: (w * plain_basis(x, t)).sum(), (0, 1))(*args)
+    chex.assert_trees_all_close(ours, (reference_x, reference_knots), atol=1e-10)
+    chex.assert_trees_all_close(ours, plain, atol=1e-10)
+    assert np.abs(reference_knots).min() > 0  # every knot has points above it
+
+
 def test_truncated_power_basis_spans_the_cubic_b_spline_space():
     # Least-squares fits of a smooth target with the two bases agree (same function space).
     x = np.linspace(-1, 1, 400)
