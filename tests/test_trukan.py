@@ -63,15 +63,12 @@ def test_shared_basis_gradient_matches_its_formula_and_plain_autodiff(order):
     reference_x = (weights[:, :order] * powers).sum(1) + (weights[:, order:] * slopes).sum(1)
     reference_knots = -(weights[:, order:] * slopes).sum(0).T
 
-    def plain_basis(x, knots):
-        truncated = [jax.nn.relu(x - knots[:, j]) ** order for j in range(5)]
-        return jnp.stack(R.powers_of(x, order)[1:] + truncated, axis=1)
-
     with jax.enable_x64(True):
         w = jnp.asarray(weights)
         args = (jnp.asarray(x), jnp.asarray(knots))
         ours = jax.grad(lambda x, t: (w * R.shared_basis_by_term(x, t, order)).sum(), (0, 1))(*args)
-        plain = jax.grad(lambda x, t: (w * plain_basis(x, t)).sum(), (0, 1))(*args)
+        plain_basis = R.shared_basis_by_term.fun  # the forward without its custom VJP
+        plain = jax.grad(lambda x, t: (w * plain_basis(x, t, order)).sum(), (0, 1))(*args)
     chex.assert_trees_all_close(ours, (reference_x, reference_knots), atol=1e-10)
     chex.assert_trees_all_close(ours, plain, atol=1e-10)
     assert np.abs(reference_knots).min() > 0  # every knot has points above it
