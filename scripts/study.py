@@ -160,7 +160,9 @@ STUDIES = {
             "paper": "--preset paper",  # the std floored at walk's zeta, 0.1
             "paper+no-floor": "--preset paper --min-std 0.001",  # free to fall below zeta
             "tuned": "--preset tuned",
-            "tuned+squash": "--preset tuned --squash tanh",  # Brax PPO's tanh-squashed Gaussian
+            # Brax PPO's tanh-squashed Gaussian, the setting with the highest return at equal
+            # steps on TruKAN-Fixed, for every model
+            "tuned+squash": Only("--preset tuned --squash tanh", tuple(MODELS)),
         },
         models=TRUKAN,
         tasks=("walk",),
