@@ -199,16 +199,18 @@ def network_profile(batch: int, repeats: int) -> dict:
     """Where the actors' time goes, in one interleaved loop against the policy-budget MLP: each
     actor's forward pass alone and forward + backward, and forward + backward with one piece
     replaced on a copy of its module: SineKAN with XLA's sin (jnp.sin), with its sine replaced
-    by its argument, with its frequencies' gradient stopped; TruKAN-Fixed without LayerNorm,
+    by its argument, with its frequencies' gradient stopped, and batch first (its layout
+    before its layers took their inputs features first); TruKAN-Fixed without LayerNorm,
     with its basis built in the layout (B, I, k+K) and transposed, and with its x^0 terms
     contracted as a column of ones in the basis instead of added to the bias; TruKAN-Learnable
     with its knots' gradient stopped (at the paper's and at --preset tuned's network flags)."""
-    with_sin, without_sine, fixed_freq, edge_major, ones_column, frozen_knots = (
+    with_sin, without_sine, fixed_freq, batch_first, edge_major, ones_column, frozen_knots = (
         module_copy(module, tag)
         for module, tag in (
             (rpo_sinekan, "sin"),
             (rpo_sinekan, "arg"),
             (rpo_sinekan, "freq"),
+            (rpo_sinekan, "bf"),
             (rpo_trukan, "bif"),
             (rpo_trukan, "ones"),
             (rpo_trukan, "knots"),
@@ -216,9 +218,10 @@ def network_profile(batch: int, repeats: int) -> dict:
     )
     with_sin.sine = jnp.sin
     without_sine.sine = lambda t: t
-    fixed_freq.sinekan_basis = lambda x, freq, phases: rpo_sinekan.sinekan_basis(
+    fixed_freq.sine_basis = lambda x, freq, phases: rpo_sinekan.sine_basis(
         x, jax.lax.stop_gradient(freq), phases
     )
+    batch_first.apply_network = sinekan_batch_first
     edge_major.shared_basis_by_term = lambda x, knots, order: rpo_trukan.trukan_basis(
         x, knots, order
     )[..., 1:].transpose(0, 2, 1)
@@ -243,6 +246,7 @@ def network_profile(batch: int, repeats: int) -> dict:
         ("SineKAN, jnp.sin", with_sin, {}),
         ("SineKAN, sine -> argument", without_sine, {}),
         ("SineKAN, frequencies' gradient stopped", fixed_freq, {}),
+        ("SineKAN, batch first", batch_first, {}),
         ("TruKAN-Fixed, no LayerNorm", rpo_trukan, {"norm": "none"}),
         ("TruKAN-Fixed, basis (B, I, k+K) transposed", edge_major, {}),
         ("TruKAN-Fixed, x^0 as a column of ones", ones_column, {}),
@@ -257,6 +261,23 @@ def network_profile(batch: int, repeats: int) -> dict:
         params, apply, _ = actor(module, overrides)
         fns[name] = (loss_gradient(apply), params)
     return interleaved_ms(fns, batch, repeats, {}, yardstick="MLP h=180 ->42")
+
+
+def sinekan_batch_first(params: dict, x: jax.Array, cfg) -> jax.Array:
+    """SineKAN's network batch first, as before rpo_sinekan's layers took their inputs features
+    first: each layer's w_g x_bi as a (B I, 1) @ (1, G) outer product, its frequencies'
+    gradient a product of the (B I, G) cotangent with a vector, and one (B, I G) @ (I G, O)
+    matmul."""
+    h = x.reshape(-1, x.shape[-1])
+    for i in range(3):
+        layer = params[f"layer{i}"]
+        if cfg.layer_norm:
+            h = rpo_sinekan.layer_norm(h.T, layer["ln_scale"], layer["ln_bias"]).T
+        theta = (h.reshape(-1, 1) @ layer["freq"][None]).reshape(*h.shape, -1)
+        basis = rpo_sinekan.sine(theta + rpo_sinekan.sine_phases(h.shape[-1], cfg.grid))
+        amplitude = layer["amplitude"].transpose(0, 2, 1).reshape(-1, layer["bias"].shape[0])
+        h = basis.reshape(h.shape[0], -1) @ amplitude + layer["bias"]
+    return h.reshape(x.shape[:-1] + h.shape[-1:])
 
 
 def layer_with_a_column_of_ones(layer: dict, x: jax.Array, cfg) -> jax.Array:

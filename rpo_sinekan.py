@@ -298,18 +298,22 @@ def sine_jvp(primals, tangents):
     return sine_of_reduced(r), sine_of_reduced(r + PI / 2) * tangents[0]
 
 
-def sinekan_basis(x: jax.Array, freq: jax.Array, phases: jax.Array) -> jax.Array:
-    """x (B, I), freq (G,), phases (I, G) -> sin(w_g x_i + p_ig), (B, I, G). The w_g x_i as a
-    matmul: as a broadcast, the frequencies' gradient was a reduction, slow on the CPU
-    (docs/performance.md)."""
-    theta = (x.reshape(-1, 1) @ freq[None]).reshape(*x.shape, -1)
-    return sine(theta + phases)
+def sine_basis(x: jax.Array, freq: jax.Array, phases: jax.Array) -> jax.Array:
+    """x (I, B), features first, freq (G,), phases (I, G) -> sin(w_g x_ib + p_ig), (G, I, B).
+    The w_g x_ib as a (G, 1) @ (1, I B) outer product, whose gradients are two products of the
+    (G, I B) cotangent with a vector: with the batch innermost these read rows of I B
+    contiguous values, and the sine's arithmetic vectorises along the batch. Batch first, the
+    same products read rows of G = 5 values and the network cost 1.5x as much on the CPU
+    (docs/performance.md); as a broadcast, the frequencies' gradient was a slow reduction."""
+    theta = (freq[:, None] @ x.reshape(1, -1)).reshape(-1, *x.shape)
+    return sine(theta + phases.T[:, :, None])
 
 
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
-    mean = x.mean(-1, keepdims=True)
-    var = ((x - mean) ** 2).mean(-1, keepdims=True)
-    return (x - mean) * jax.lax.rsqrt(var + 1e-5) * scale + bias
+    """Over the features of x (I, B)."""
+    mean = x.mean(0)
+    var = ((x - mean) ** 2).mean(0)
+    return (x - mean) * jax.lax.rsqrt(var + 1e-5) * scale[:, None] + bias[:, None]
 
 
 def init_layer(
@@ -342,25 +346,25 @@ def init_layer(
 
 
 def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
-    """y_o = sum_{i,g} A_iog sin(w_g x_i + p_ig) + b_o, as one (B, I*G) @ (I*G, O) matmul
-    (forward+backward 16% faster on the CPU than the same einsum over (I, O, G))."""
+    """Features first: x (I, B) -> y (O, B), y_ob = sum_{i,g} A_iog sin(w_g x_ib + p_ig) + b_o,
+    as one (O, G I) @ (G I, B) matmul."""
     if cfg.layer_norm:
         x = layer_norm(x, layer["ln_scale"], layer["ln_bias"])
-    basis = sinekan_basis(x, layer["freq"], sine_phases(x.shape[-1], cfg.grid))  # (B, I, G)
-    batch, fan_in, grid = basis.shape
-    amplitude = layer["amplitude"].transpose(0, 2, 1).reshape(fan_in * grid, -1)
-    return basis.reshape(batch, fan_in * grid) @ amplitude + layer["bias"]
+    basis = sine_basis(x, layer["freq"], sine_phases(x.shape[0], cfg.grid))  # (G, I, B)
+    fan_out = layer["bias"].shape[0]
+    amplitude = layer["amplitude"].transpose(1, 2, 0).reshape(fan_out, -1)  # (O, G I)
+    return amplitude @ basis.reshape(-1, x.shape[1]) + layer["bias"][:, None]
 
 
 def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
     """One layer's edges for `analyze.py edges`: x (B, I) -> the values the edges see (after any
-    LayerNorm) and phi: (G, I) -> (G, I, O), every phi_io(u) = sum_g A_iog sin(w_g u + p_ig)."""
-    u = layer_norm(x, layer["ln_scale"], layer["ln_bias"]) if cfg.layer_norm else x
+    LayerNorm) and phi: (N, I) -> (N, I, O), every phi_io(u) = sum_g A_iog sin(w_g u + p_ig)."""
+    u = layer_norm(x.T, layer["ln_scale"], layer["ln_bias"]).T if cfg.layer_norm else x
     phases = sine_phases(x.shape[-1], cfg.grid)
     return {
         "inputs": u,
         "phi": lambda grid: jnp.einsum(
-            "gij,ioj->gio", sinekan_basis(grid, layer["freq"], phases), layer["amplitude"]
+            "gin,iog->nio", sine_basis(grid.T, layer["freq"], phases), layer["amplitude"]
         ),
     }
 
@@ -376,12 +380,13 @@ def init_network(key: jax.Array, in_size: int, out_size: int, hidden: int, cfg: 
 
 
 def apply_network(params: dict, x: jax.Array, cfg: Config) -> jax.Array:
-    """x (..., in) -> (..., out) through the three layers."""
+    """x (..., in) -> (..., out) through the three layers, which take their inputs features
+    first (apply_layer)."""
     lead = x.shape[:-1]
-    h = x.reshape(-1, x.shape[-1])
+    h = x.reshape(-1, x.shape[-1]).T
     for i in range(3):
         h = apply_layer(params[f"layer{i}"], h, cfg)
-    return h.reshape(lead + h.shape[-1:])
+    return h.T.reshape(lead + h.shape[:1])
 
 
 # === RPO core (identical in every rpo_*.py file) =============================================

@@ -2,6 +2,7 @@
 B-splines, numpy's sines, CleanRL's and Brax PPO's MLPs), their budgets, each end to end."""
 
 import dataclasses
+import functools
 import json
 import math
 import subprocess
@@ -161,7 +162,7 @@ def test_sinekan_forward_matches_a_direct_numpy_evaluation():
         np.asarray(layer["bias"]),
     )
     np.testing.assert_allclose(
-        rpo_sinekan.apply_layer(layer, jnp.asarray(x), cfg), expected, rtol=1e-4, atol=1e-5
+        rpo_sinekan.apply_layer(layer, jnp.asarray(x).T, cfg).T, expected, rtol=1e-4, atol=1e-5
     )
     later = rpo_sinekan.init_layer(jax.random.PRNGKey(2), 4, 3, cfg, first=False)
     np.testing.assert_allclose(later["freq"], np.arange(1, 6) / 6, rtol=1e-6)
@@ -210,8 +211,40 @@ def test_sinekan_gradients_match_a_jnp_sin_layer():
     def loss(apply):
         return jax.grad(lambda layer, x: (jnp.tanh(apply(layer, x)) ** 2).sum(), (0, 1))
 
-    got = loss(lambda layer, x: rpo_sinekan.apply_layer(layer, x, cfg))(layer, x)
+    got = loss(lambda layer, x: rpo_sinekan.apply_layer(layer, x.T, cfg).T)(layer, x)
     chex.assert_trees_all_close(got, loss(plain)(layer, x), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_sinekan_network_features_first_is_the_batch_first_network(layer_norm):
+    """apply_network runs its layers features first (I, B); the plain batch-first network with
+    jnp.sin and a LayerNorm over each row's features gives the same outputs and gradients."""
+    cfg = dataclasses.replace(SINE_CFG, layer_norm=layer_norm)
+    params = rpo_sinekan.init_network(jax.random.PRNGKey(6), 7, 4, 9, cfg)
+    for layer in params.values():  # LayerNorm parameters away from their 1 and 0
+        layer.update({k: v * 1.3 + 0.2 for k, v in layer.items() if k.startswith("ln_")})
+    x = jax.random.normal(jax.random.PRNGKey(7), (2, 16, 7))
+
+    def plain(params, x):
+        h = x
+        for i in range(3):
+            layer = params[f"layer{i}"]
+            if layer_norm:
+                mean, var = h.mean(-1, keepdims=True), h.var(-1, keepdims=True)
+                h = (h - mean) / jnp.sqrt(var + 1e-5) * layer["ln_scale"] + layer["ln_bias"]
+            phases = rpo_sinekan.sine_phases(h.shape[-1], cfg.grid)
+            basis = jnp.sin(h[..., None] * layer["freq"] + phases)
+            h = jnp.einsum("nbig,iog->nbo", basis, layer["amplitude"]) + layer["bias"]
+        return h
+
+    def loss(apply):
+        return jax.grad(lambda params, x: (jnp.tanh(apply(params, x)) ** 2).sum(), (0, 1))
+
+    ours = functools.partial(rpo_sinekan.apply_network, cfg=cfg)
+    assert ("ln_scale" in params["layer1"]) == layer_norm
+    # float32 through three layers, our sine against XLA's: a wrong layout is off by O(1)
+    chex.assert_trees_all_close(ours(params, x), plain(params, x), rtol=1e-5, atol=1e-6)
+    chex.assert_trees_all_close(loss(ours)(params, x), loss(plain)(params, x), rtol=1e-4, atol=1e-5)
 
 
 def test_sinekan_head_scale_scales_the_actors_output_layer_only():
@@ -243,10 +276,10 @@ def test_sinekan_fan_in_amplitude_init_lets_the_hidden_layers_see_the_input():
     code, scaled = (rpo_sinekan.init_network(key, 4, 2, 85, cfg) for cfg in (SINE_CFG, fan_in))
 
     def hidden_spread(params, cfg):
-        h = x
+        h = x.T  # the layers take their inputs features first
         for i in range(2):
             h = rpo_sinekan.apply_layer(params[f"layer{i}"], h, cfg)
-        return float(h.std(0).mean())
+        return float(h.std(1).mean())
 
     assert hidden_spread(code, SINE_CFG) < 1e-3 and 0.02 < hidden_spread(scaled, fan_in) < 0.2
     for i, (fan_in_i, fan_out_i) in enumerate([(4, 85), (85, 85), (85, 2)]):

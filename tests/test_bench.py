@@ -3,6 +3,7 @@ asserted)."""
 
 import json
 
+import chex
 import jax
 
 import bench
@@ -32,6 +33,7 @@ def test_bench_tiny_writes_every_section(tmp_path, capsys):
     assert {
         "SineKAN, forward only",
         "SineKAN, jnp.sin",
+        "SineKAN, batch first",
         "TruKAN-Fixed, no LayerNorm",
         "TruKAN-Fixed, x^0 as a column of ones",
         "KAN, forward only",
@@ -77,3 +79,16 @@ def test_tuned_trainers_rate_each_model_against_the_mlp_in_turns(monkeypatch):
     assert all(row["sps"] > 0 and row["x_mlp_rate"] > 0 for row in rates["PointMass"].values())
     assert rates["PointMass"]["MLP"]["net_x_mlp"] == 1.0
     assert all(row["net_ms"] > 0 for row in rates["PointMass"].values())
+
+
+def test_the_profiles_batch_first_sinekan_is_sinekans_network():
+    """The profile's `SineKAN, batch first` row times the network rpo_sinekan computes."""
+    cfg = bench.rpo_sinekan.Config(task="walk")
+    params = bench.rpo_sinekan.init_network(jax.random.PRNGKey(0), 7, 4, 9, cfg)
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 16, 7))
+    chex.assert_trees_all_close(
+        bench.sinekan_batch_first(params, x, cfg),
+        bench.rpo_sinekan.apply_network(params, x, cfg),
+        rtol=1e-5,
+        atol=1e-6,
+    )
