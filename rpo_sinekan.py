@@ -345,6 +345,27 @@ def init_layer(
     return layer
 
 
+@jax.custom_vjp
+def amplitudes_times_basis(amplitude: jax.Array, basis: jax.Array) -> jax.Array:
+    """(O, G I) @ (G I, B). Its gradient uses the basis only as the left operand of a product
+    over its rows: autodiff's amplitude gradient, gy @ basis^T, made XLA's CPU backend copy the
+    basis transposed (recomputing the sine in it) for every minibatch when vmapped over seeds,
+    and SineKAN trained at 0.34x the MLP's rate against 0.54x (docs/performance.md)."""
+    return amplitude @ basis
+
+
+def amplitudes_times_basis_fwd(amplitude, basis):
+    return amplitude @ basis, (amplitude, basis)
+
+
+def amplitudes_times_basis_vjp(residuals, cotangent):
+    amplitude, basis = residuals
+    return (basis @ cotangent.T).T, amplitude.T @ cotangent
+
+
+amplitudes_times_basis.defvjp(amplitudes_times_basis_fwd, amplitudes_times_basis_vjp)
+
+
 def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
     """Features first: x (I, B) -> y (O, B), y_ob = sum_{i,g} A_iog sin(w_g x_ib + p_ig) + b_o,
     as one (O, G I) @ (G I, B) matmul."""
@@ -353,7 +374,7 @@ def apply_layer(layer: dict, x: jax.Array, cfg: Config) -> jax.Array:
     basis = sine_basis(x, layer["freq"], sine_phases(x.shape[0], cfg.grid))  # (G, I, B)
     fan_out = layer["bias"].shape[0]
     amplitude = layer["amplitude"].transpose(1, 2, 0).reshape(fan_out, -1)  # (O, G I)
-    return amplitude @ basis.reshape(-1, x.shape[1]) + layer["bias"][:, None]
+    return amplitudes_times_basis(amplitude, basis.reshape(-1, x.shape[1])) + layer["bias"][:, None]
 
 
 def edge_functions(layer: dict, x: jax.Array, cfg: Config) -> dict:
