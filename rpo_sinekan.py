@@ -349,8 +349,9 @@ def init_layer(
 def amplitudes_times_basis(amplitude: jax.Array, basis: jax.Array) -> jax.Array:
     """(O, G I) @ (G I, B). Its gradient uses the basis only as the left operand of a product
     over its rows: autodiff's amplitude gradient, gy @ basis^T, made XLA's CPU backend copy the
-    basis transposed (recomputing the sine in it) for every minibatch when vmapped over seeds,
-    and SineKAN trained at 0.34x the MLP's rate against 0.54x (docs/performance.md)."""
+    basis transposed (recomputing the sine in it) for every minibatch when vmapped over seeds:
+    SineKAN trained at 0.37x the MLP's rate on PointMass with it, 0.53x without
+    (docs/performance.md)."""
     return amplitude @ basis
 
 
