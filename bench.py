@@ -203,8 +203,18 @@ def network_profile(batch: int, repeats: int) -> dict:
     before its layers took their inputs features first); TruKAN-Fixed without LayerNorm,
     with its basis built in the layout (B, I, k+K) and transposed, and with its x^0 terms
     contracted as a column of ones in the basis instead of added to the bias; TruKAN-Learnable
-    with its knots' gradient stopped (at the paper's and at --preset tuned's network flags)."""
-    with_sin, without_sine, fixed_freq, batch_first, edge_major, ones_column, frozen_knots = (
+    with its knots' gradient stopped (at the paper's and at --preset tuned's network flags);
+    both TruKANs with no gradient into their first layer's LayerNorm and knots."""
+    (
+        with_sin,
+        without_sine,
+        fixed_freq,
+        batch_first,
+        edge_major,
+        ones_column,
+        frozen_knots,
+        frozen_first,
+    ) = (
         module_copy(module, tag)
         for module, tag in (
             (rpo_sinekan, "sin"),
@@ -214,6 +224,7 @@ def network_profile(batch: int, repeats: int) -> dict:
             (rpo_trukan, "bif"),
             (rpo_trukan, "ones"),
             (rpo_trukan, "knots"),
+            (rpo_trukan, "first"),
         )
     )
     with_sin.sine = jnp.sin
@@ -229,6 +240,7 @@ def network_profile(batch: int, repeats: int) -> dict:
     frozen_knots.layer_knots = lambda layer, cfg: jax.lax.stop_gradient(
         rpo_trukan.layer_knots(layer, cfg)
     )
+    frozen_first.apply_network = trukan_first_layer_frozen
     nets = {"MLP h=180 ->42": actor(rpo_mlp, {}, 42, 180)}
     nets.update(
         {
@@ -257,6 +269,12 @@ def network_profile(batch: int, repeats: int) -> dict:
             frozen_knots,
             {**tuned, "learnable_knots": True},
         ),
+        ("TruKAN-Fixed, first layer's LayerNorm frozen", frozen_first, {}),
+        (
+            "TruKAN-Learnable, first layer's LayerNorm and knots frozen",
+            frozen_first,
+            {"learnable_knots": True},
+        ),
     ):
         params, apply, _ = actor(module, overrides)
         fns[name] = (loss_gradient(apply), params)
@@ -278,6 +296,17 @@ def sinekan_batch_first(params: dict, x: jax.Array, cfg) -> jax.Array:
         amplitude = layer["amplitude"].transpose(0, 2, 1).reshape(-1, layer["bias"].shape[0])
         h = basis.reshape(h.shape[0], -1) @ amplitude + layer["bias"]
     return h.reshape(x.shape[:-1] + h.shape[-1:])
+
+
+def trukan_first_layer_frozen(params: dict, x: jax.Array, cfg) -> jax.Array:
+    """rpo_trukan's network with no gradient into the parameters before its first contraction
+    (the first LayerNorm's scale and bias, the first layer's knots): what it costs that an MLP
+    never needs its first layer's input cotangent, and TruKAN's first basis does for them."""
+    first = {
+        name: leaf if name in ("coef", "bias") else jax.lax.stop_gradient(leaf)
+        for name, leaf in params["layer0"].items()
+    }
+    return rpo_trukan.apply_network({**params, "layer0": first}, x, cfg)
 
 
 def layer_with_a_column_of_ones(layer: dict, x: jax.Array, cfg) -> jax.Array:

@@ -5,6 +5,7 @@ import json
 
 import chex
 import jax
+import jax.numpy as jnp
 
 import bench
 import common
@@ -38,6 +39,8 @@ def test_bench_tiny_writes_every_section(tmp_path, capsys):
         "TruKAN-Fixed, x^0 as a column of ones",
         "KAN, forward only",
         "TruKAN-Learnable, tuned, knots' gradient stopped",
+        "TruKAN-Fixed, first layer's LayerNorm frozen",
+        "TruKAN-Learnable, first layer's LayerNorm and knots frozen",
     } <= set(profile) and profile["MLP h=180 ->42"]["x_mlp"] == 1.0
     assert bench.rpo_sinekan.sine is not jax.numpy.sin  # the profile's variants are copies
     table = capsys.readouterr().out
@@ -92,3 +95,28 @@ def test_the_profiles_batch_first_sinekan_is_sinekans_network():
         rtol=1e-5,
         atol=1e-6,
     )
+
+
+def test_the_profiles_frozen_first_layer_stops_only_its_layernorm_and_knots():
+    """`first layer's LayerNorm (and knots) frozen` computes TruKAN's network; its gradient is
+    autodiff's but zero for the first layer's LayerNorm and knots."""
+    cfg = bench.rpo_trukan.Config(task="walk", learnable_knots=True)
+    params = bench.rpo_trukan.init_network(jax.random.PRNGKey(0), 7, 4, 9, cfg)
+    x = jax.random.normal(jax.random.PRNGKey(1), (16, 7))
+    frozen, plain = (
+        bench.loss_gradient(lambda p, x, f=f: f(p, x, cfg))
+        for f in (bench.trukan_first_layer_frozen, bench.rpo_trukan.apply_network)
+    )
+    chex.assert_trees_all_close(
+        bench.trukan_first_layer_frozen(params, x, cfg),
+        bench.rpo_trukan.apply_network(params, x, cfg),
+    )
+    got, want = frozen(params, x), plain(params, x)
+    stopped = {"ln_scale", "ln_bias", "knot_logits"}
+    assert stopped <= set(got["layer0"])
+    for name in stopped:
+        chex.assert_trees_all_close(got["layer0"][name], jnp.zeros_like(want["layer0"][name]))
+        assert float(jnp.abs(want["layer0"][name]).max()) > 0  # autodiff's is not zero
+    want["layer0"] = {n: leaf for n, leaf in want["layer0"].items() if n not in stopped}
+    got["layer0"] = {n: leaf for n, leaf in got["layer0"].items() if n not in stopped}
+    chex.assert_trees_all_close(got, want, rtol=1e-6, atol=1e-7)
