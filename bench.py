@@ -416,8 +416,33 @@ def tuned_trainer_rates(tasks: tuple[str, ...], repeats: int) -> dict:
     return results
 
 
+EVAL_BATCHES = (1, 4, 8)
+
+
+def evaluation_batch_seconds(trainer, batches: tuple[int, ...], repeats: int) -> dict:
+    """--eval-batch D -> the median seconds of one call of the run's evaluation program
+    (common.compile_evaluate: D policies' evaluations side by side), one seed."""
+    runners = common.init_runners(trainer)
+    sharding, replicated = common.seed_sharding(trainer.cfg, runners)
+    policy = common.fetch((runners.params, runners.obs_stats))
+    seconds = {}
+    for batch in batches:
+        batched = trainer._replace(cfg=dataclasses.replace(trainer.cfg, eval_batch=batch))
+        evaluate = common.compile_evaluate(batched, runners, sharding, replicated)
+        inputs = common.evaluation_inputs(batched.cfg, [policy] * batch, [0] * batch, sharding)
+        jax.block_until_ready(evaluate(runners, *inputs))
+        runs = []
+        for _ in range(repeats):
+            start = time.time()
+            jax.block_until_ready(evaluate(runners, *inputs))
+            runs.append(time.time() - start)
+        seconds[str(batch)] = statistics.median(runs)
+    return seconds
+
+
 def trainer_phases(task: str, num_envs: int, unroll: int, repeats: int) -> dict:
-    """Where TruKAN-Fixed's time goes: one rollout + GAE, one update (all epochs), one eval."""
+    """Where TruKAN-Fixed's time goes: one rollout + GAE, one update (all epochs), one eval,
+    and its run's evaluation program at each EVAL_BATCHES --eval-batch."""
     trainer = rpo_trukan.make_train(
         rpo_trukan.Config(task=task, num_envs=num_envs, unroll_length=unroll)
     )
@@ -430,6 +455,7 @@ def trainer_phases(task: str, num_envs: int, unroll: int, repeats: int) -> dict:
     cfg = trainer.cfg
     chunk_s = cfg.iterations_per_chunk * (collect_s + learn_s)
     return {
+        "eval_batch_s": evaluation_batch_seconds(trainer, EVAL_BATCHES, repeats=1),
         "collect_ms": 1e3 * collect_s,
         "learn_ms": 1e3 * learn_s,
         "eval_s": eval_s,
@@ -596,6 +622,12 @@ def print_table(report: dict) -> None:
             f"{ph['eval_s']:.1f} s = {100 * ph['eval_share']:.0f}% of a chunk's wall time, "
             f"{ph['sps_with_eval']:,.0f} steps/s with it"
         )
+        if "eval_batch_s" in ph:
+            cells = ", ".join(
+                f"{batch}: {s:.1f} s ({s / int(batch):.1f} s each)"
+                for batch, s in ph["eval_batch_s"].items()
+            )
+            print(f"TruKAN-Fixed's evaluation program by --eval-batch: {cells}")
 
 
 def previous_report(path: str, report: dict) -> dict:

@@ -490,36 +490,41 @@ class Progress:
         self.num_seeds = num_seeds
         self.start_time = time.time()
 
-    def line(self, env_steps: int, records: list[dict]) -> str:
-        """records: one eval record per seed. With one seed the ± is the spread of its
-        evaluation episodes; with several it is the spread of the seeds' mean returns."""
+    def line(self, env_steps: int, records: list[dict] | None = None) -> str:
+        """records: one eval record per seed (eval_text); None: a chunk whose evaluation runs
+        with a later batch (--eval-batch)."""
         sps = self.sps(env_steps)
-        returns = np.array([r["eval_return_mean"] for r in records])
         # no steps yet (the step-0 eval, Brax PPO's first eval): no rate, no ETA
         eta = (
             format_seconds((self.total_steps - env_steps) * self.num_seeds / sps)
             if sps > 0
             else "?"
         )
-        spread = (
-            f"± {records[0].get('eval_return_std', 0.0):.2f} over episodes"
-            if len(records) == 1
-            else f"± {returns.std():.2f} over {len(records)} seeds"
-        )
         per_seed = " per seed" if self.num_seeds > 1 else ""
         over = f" over {self.num_seeds} seeds" if self.num_seeds > 1 else ""
+        evaluation = eval_text(records) if records else "evaluated with its batch"
         return (
             f"[{100.0 * env_steps / self.total_steps:5.1f}%] steps {env_steps:>12,}{per_seed} | "
-            f"{sps:>9,.0f} SPS{over} | ETA {eta} | eval return {returns.mean():8.2f} {spread}"
+            f"{sps:>9,.0f} SPS{over} | ETA {eta} | {evaluation}"
         )
 
-    def sps(self, env_steps: int) -> float:
-        """Env steps per second, summed over the seeds, since the start (or the resume)."""
-        return (
-            (env_steps - self.start_step)
-            * self.num_seeds
-            / max(time.time() - self.start_time, 1e-9)
-        )
+    def sps(self, env_steps: int, now: float | None = None) -> float:
+        """Env steps per second, summed over the seeds, from the start (or the resume) to now
+        (default: this moment)."""
+        now = time.time() if now is None else now
+        return (env_steps - self.start_step) * self.num_seeds / max(now - self.start_time, 1e-9)
+
+
+def eval_text(records: list[dict]) -> str:
+    """records: one eval record per seed. With one seed the ± is the spread of its evaluation
+    episodes; with several it is the spread of the seeds' mean returns."""
+    returns = np.array([r["eval_return_mean"] for r in records])
+    spread = (
+        f"± {records[0].get('eval_return_std', 0.0):.2f} over episodes"
+        if len(records) == 1
+        else f"± {returns.std():.2f} over {len(records)} seeds"
+    )
+    return f"eval return {returns.mean():8.2f} {spread}"
 
 
 def format_seconds(seconds: float) -> str:
@@ -691,10 +696,10 @@ def load_run_checkpoint(run_dir: Path, like: Any, model: str) -> tuple[Any, dict
 # an rpo file (the RPO core's flags, not its network):
 # - PRESETS, {name: {flag: value}} (merge_presets), and a frozen Config dataclass whose fields
 #   carry their help text (metadata "help", optionally "choices"), among them the core's task,
-#   preset, seed, num_seeds, total_steps, num_envs, num_eval_envs, eval_every, unroll_length,
-#   num_minibatches, accumulate, update_epochs, target_kl, episode_length, min_std, max_std,
-#   zeta, policy_lr_scale, hidden, learning_rate and run_dir (validate_flags checks them on
-#   the resolved config), and the properties batch_size and iterations_per_chunk;
+#   preset, seed, num_seeds, total_steps, num_envs, num_eval_envs, eval_every, eval_batch,
+#   unroll_length, num_minibatches, accumulate, update_epochs, target_kl, episode_length,
+#   min_std, max_std, zeta, policy_lr_scale, hidden, learning_rate and run_dir (validate_flags
+#   checks them on the resolved config), and the properties batch_size and iterations_per_chunk;
 # - make_train(cfg) -> a Trainer with cfg (the resolved config), env (a VecEnv), hidden, model
 #   (its name), sizes ({policy_params, value_params, knot_params} for config.json),
 #   init(key) -> runner, train_chunk(runner) -> (runner, metrics) and evaluate(runner, key)
@@ -741,6 +746,7 @@ def validate_flags(cfg: Any) -> None:
         "num_envs",
         "num_eval_envs",
         "eval_every",
+        "eval_batch",
         "unroll_length",
         "num_minibatches",
         "accumulate",
@@ -880,8 +886,9 @@ def parse_args(
     return config_cls(**args), given, resume, distributed
 
 
-# Flags that may differ when a run is resumed: where it lives and how long it goes on.
-RESUMABLE_CHANGES = ("run_dir", "total_steps")
+# Flags that may differ when a run is resumed: where it lives, how long it goes on and how many
+# evaluations run together (each evaluates what it would alone).
+RESUMABLE_CHANGES = ("run_dir", "total_steps", "eval_batch")
 # What config.json holds besides the flags (see run_config).
 DERIVED_KEYS = {
     "model",
@@ -942,10 +949,10 @@ def run_config(trainer: Any) -> dict:
     }
 
 
-def check_finite(metrics: dict, runner: Any, env_steps: int, run_dir: Path) -> None:
+def check_finite(metrics: dict, params: Any, env_steps: int, run_dir: Path) -> None:
     """Stop the run, naming the step and what went bad, before anything is saved."""
     bad = sorted(k for k, v in metrics.items() if not np.isfinite(v).all())
-    if not all(np.isfinite(x).all() for x in jax.tree_util.tree_leaves(runner.params)):
+    if not all(np.isfinite(x).all() for x in jax.tree_util.tree_leaves(params)):
         bad.append("parameters")
     if bad:
         raise FloatingPointError(
@@ -1016,10 +1023,21 @@ def init_runners(trainer: Any) -> Any:
     return jax.jit(lambda keys: jax.lax.map(trainer.init, keys))(keys)
 
 
+class Pending(NamedTuple):
+    """A chunk's state awaiting its evaluation (--eval-batch): what the evaluation reads and
+    what its records say of the chunk."""
+
+    chunks_done: int
+    policy: tuple  # (params, obs_stats) of every seed, as numpy
+    metrics: dict
+    timing: dict  # wall_time, sps and train_seconds at the chunk's end
+
+
 class RunLog:
-    """A run's records and files: evaluates, checks, checkpoints and logs after each chunk,
-    keeping every record (history) and the last evaluation's episode and state (for the
-    edges picture). Process 0 alone writes."""
+    """A run's records and files: after each chunk checks it and keeps what its evaluation
+    needs; every --eval-batch chunks (and after the last) evaluates them together, then logs
+    and checkpoints. It keeps every record (history) and the last evaluation's episode and
+    state (for the edges picture). Process 0 alone writes."""
 
     def __init__(
         self,
@@ -1043,6 +1061,7 @@ class RunLog:
         self.writes = is_main_process()
         self.episode = None  # the last evaluation's first episode, for edges.png
         self.runner = None  # the state of the last checkpoint
+        self.pending: list[Pending] = []
         done = history[-1]["env_steps"] if history else 0
         total = num_chunks(self.cfg) * steps_per_chunk(self.cfg)
         self.progress = Progress(total, done, self.cfg.num_seeds)
@@ -1052,38 +1071,49 @@ class RunLog:
             print(*args, **kwargs)
 
     def record(self, runner: Any, chunks_done: int, metrics: dict, train_seconds: float) -> None:
-        """Evaluate, check, checkpoint and log the state after chunks_done chunks."""
+        """Check the state after chunks_done chunks and keep its policy for its evaluation;
+        evaluate, checkpoint and log once --eval-batch of them wait, or after the last chunk."""
         cfg = self.cfg
         env_steps = chunks_done * steps_per_chunk(cfg)
+        policy = fetch((runner.params, runner.obs_stats))
+        check_finite(metrics, policy[0], env_steps, self.run_dir)
+        now = time.time()
+        timing = {
+            "wall_time": now - self.start,
+            "sps": self.progress.sps(env_steps, now),
+            "train_seconds": train_seconds,
+        }
+        self.pending.append(Pending(chunks_done, policy, metrics, timing))
+        if cfg.eval_batch > 1:
+            self.log(self.progress.line(env_steps), flush=True)
+        if len(self.pending) == cfg.eval_batch or chunks_done == num_chunks(cfg):
+            self.evaluate_pending(runner)
+
+    def evaluate_pending(self, runner: Any) -> None:
+        """Evaluate the waiting chunks' policies in one program (padded to --eval-batch with
+        the last), record each as after its own chunk, then checkpoint `runner`."""
+        cfg, pending = self.cfg, self.pending
+        self.pending = []
         eval_start = time.time()
-        keys = put_global(eval_keys(cfg, chunks_done), self.sharding.key)  # like the seeds' keys
-        stats = fetch(self.evaluate(runner, keys))
-        self.episode = stats.pop("episode")
-        timing = {"train_seconds": train_seconds, "eval_seconds": time.time() - eval_start}
+        inputs = evaluation_inputs(
+            cfg, [p.policy for p in pending], [p.chunks_done for p in pending], self.sharding
+        )
+        stats = fetch(self.evaluate(runner, *inputs))
+        self.episode = jax.tree_util.tree_map(lambda x: x[len(pending) - 1], stats.pop("episode"))
+        eval_seconds = (time.time() - eval_start) / len(pending)
         self.runner = fetch(resume_state(runner))  # what a checkpoint keeps
-        check_finite(metrics, self.runner, env_steps, self.run_dir)
-        sps = self.progress.sps(env_steps)
-        records = [
-            {
-                "seed": cfg.seed + s,
-                "env_steps": env_steps,
-                "wall_time": time.time() - self.start,
-                "sps": sps,
-                "compile_seconds": self.compile_seconds,
-                **timing,
-                "learning_rate": cfg.learning_rate,
-                "device": jax.devices()[0].device_kind,
-                **{k: plain(v[s]) for k, v in {**stats, **metrics}.items()},
-            }
-            for s in range(cfg.num_seeds)
+        evaluations = [
+            self.chunk_records(chunk, {k: v[i] for k, v in stats.items()}, eval_seconds)
+            for i, chunk in enumerate(pending)
         ]
+        records = [record for seeds in evaluations for record in seeds]
         self.history.extend(records)
         if self.writes:
             save_checkpoint(
                 self.run_dir / "checkpoint.npz",
                 self.runner,
                 {
-                    "env_steps": env_steps,
+                    "env_steps": records[-1]["env_steps"],
                     "model": self.config["model"],
                     "config": dataclasses.asdict(cfg),
                     "metrics": self.history,
@@ -1091,13 +1121,66 @@ class RunLog:
             )
             for record in records:
                 append_metrics(self.run_dir, record)
-        self.log(self.progress.line(env_steps, records), flush=True)
-        if cfg.num_seeds > 1:
+        for seeds in evaluations:
+            self.log_evaluation(seeds)
+
+    def chunk_records(self, chunk: Pending, stats: dict, eval_seconds: float) -> list[dict]:
+        """A record per seed of a chunk and its evaluation's stats (leaves (seeds, ...))."""
+        cfg = self.cfg
+        return [
+            {
+                "seed": cfg.seed + s,
+                "env_steps": chunk.chunks_done * steps_per_chunk(cfg),
+                "wall_time": chunk.timing["wall_time"],
+                "sps": chunk.timing["sps"],
+                "compile_seconds": self.compile_seconds,
+                "train_seconds": chunk.timing["train_seconds"],
+                "eval_seconds": eval_seconds,
+                "learning_rate": cfg.learning_rate,
+                "device": jax.devices()[0].device_kind,
+                **{k: plain(v[s]) for k, v in {**stats, **chunk.metrics}.items()},
+            }
+            for s in range(cfg.num_seeds)
+        ]
+
+    def log_evaluation(self, records: list[dict]) -> None:
+        """One evaluation's console lines: with --eval-batch 1 the chunk's progress line, else
+        a line of its own (the chunk's progress line came when it ended); a line per seed."""
+        env_steps = records[0]["env_steps"]
+        if self.cfg.eval_batch == 1:
+            self.log(self.progress.line(env_steps, records), flush=True)
+        else:
+            self.log(f"    after step {env_steps:>12,}: {eval_text(records)}", flush=True)
+        if self.cfg.num_seeds > 1:
             for record in records:
                 self.log(
                     f"    seed {record['seed']}: eval return {record['eval_return_mean']:.2f}"
                     f" ± {record['eval_return_std']:.2f} over its episodes"
                 )
+
+
+def evaluation_inputs(cfg: Any, policies: list, chunks: list[int], sharding: Any) -> tuple:
+    """(params, obs_stats, keys) on the devices: the policies ((params, obs_stats) host trees)
+    evaluated after these chunks and their evaluations' keys, stacked and padded to
+    --eval-batch with the last: what the evaluate program takes after the runner."""
+    padding = cfg.eval_batch - len(policies)
+    policies, chunks = policies + policies[-1:] * padding, chunks + chunks[-1:] * padding
+    params, obs_stats = stacked(policies, (sharding.params, sharding.obs_stats))
+    return params, obs_stats, stacked([eval_keys(cfg, chunk) for chunk in chunks], sharding.key)
+
+
+def stacked(trees: list, shardings: Any) -> Any:
+    """Host trees of like structure stacked on a new leading axis, put on the devices as
+    `shardings` (the trees' own) with that axis whole."""
+
+    def with_leading_axis(sharding):
+        if isinstance(sharding, jax.sharding.NamedSharding):
+            spec = jax.sharding.PartitionSpec(None, *sharding.spec)
+            return jax.sharding.NamedSharding(sharding.mesh, spec)
+        return sharding
+
+    tree = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *trees)
+    return put_global(tree, jax.tree_util.tree_map(with_leading_axis, shardings))
 
 
 def open_run(trainer: Any, resume: bool) -> tuple[Any, Path, dict, list[dict]]:
@@ -1138,18 +1221,31 @@ def header_lines(trainer: Any, config: dict, run_dir: Path, done_chunks: int | N
 
 
 def compile_programs(trainer: Any, runner: Any, sharding: Any, replicated: Any):
-    """(train_chunk, evaluate), both vmapped over the seeds, jitted for these shardings and
-    compiled ahead of the loop (so the first chunk's time is training, not compiling)."""
+    """(train_chunk, evaluate), jitted for these shardings and compiled ahead of the loop (so
+    the first chunk's time is training, not compiling); train_chunk vmapped over the seeds."""
     train_chunk = (
         jax.jit(jax.vmap(trainer.train_chunk), out_shardings=(sharding, replicated))
         .lower(runner)
         .compile()
     )
-    keys = put_global(eval_keys(trainer.cfg, 0), sharding.key)
-    evaluate = (
-        jax.jit(jax.vmap(trainer.evaluate), out_shardings=replicated).lower(runner, keys).compile()
-    )
-    return train_chunk, evaluate
+    return train_chunk, compile_evaluate(trainer, runner, sharding, replicated)
+
+
+def compile_evaluate(trainer: Any, runner: Any, sharding: Any, replicated: Any) -> Callable:
+    """evaluate(runner, *evaluation_inputs(...)), compiled: the evaluations of --eval-batch
+    policies and of every seed in one program, each as trainer.evaluate evaluates the runner
+    with the policy's params and obs_stats."""
+
+    def evaluate_each(runner, params, obs_stats, keys):
+        def evaluate_seeds(params, obs_stats, keys):
+            policy = runner._replace(params=params, obs_stats=obs_stats)
+            return jax.vmap(trainer.evaluate)(policy, keys)
+
+        return jax.vmap(evaluate_seeds)(params, obs_stats, keys)
+
+    policy = fetch((runner.params, runner.obs_stats))
+    inputs = evaluation_inputs(trainer.cfg, [policy], [0], sharding)
+    return jax.jit(evaluate_each, out_shardings=replicated).lower(runner, *inputs).compile()
 
 
 def finish_run(trainer: Any, run: RunLog) -> None:

@@ -72,6 +72,13 @@ class Config:
     num_envs: int = _flag(4096, "parallel training envs")
     num_eval_envs: int = _flag(128, "eval envs (one deterministic episode each)")
     eval_every: int = _flag(1_000_000, "env steps between evaluations, logs and checkpoints")
+    eval_batch: int = _flag(
+        1,
+        "evaluate the policies of this many chunks together, in one program of eval_batch x "
+        "num_eval_envs episodes, each as it would be alone; they are logged and checkpointed "
+        "together. On a GPU an evaluation's steps, one after another, cost about what several "
+        "side by side do",
+    )
     unroll_length: int = _flag(16, "env steps per env per collected batch")
     num_minibatches: int = _flag(32, "minibatches per collected batch")
     accumulate: int = _flag(8, "minibatches whose gradients are averaged into one AdamW step")

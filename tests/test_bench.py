@@ -9,6 +9,7 @@ import jax.numpy as jnp
 
 import bench
 import common
+from conftest import SMALL_RUN
 
 
 def test_bench_tiny_writes_every_section(tmp_path, capsys):
@@ -120,3 +121,9 @@ def test_the_profiles_frozen_first_layer_stops_only_its_layernorm_and_knots():
     want["layer0"] = {n: leaf for n, leaf in want["layer0"].items() if n not in stopped}
     got["layer0"] = {n: leaf for n, leaf in got["layer0"].items() if n not in stopped}
     chex.assert_trees_all_close(got, want, rtol=1e-6, atol=1e-7)
+
+
+def test_the_evaluation_batch_timing_runs_the_runs_program_at_each_batch():
+    trainer = bench.rpo_trukan.make_train(bench.rpo_trukan.Config(**SMALL_RUN, hidden=4))
+    seconds = bench.evaluation_batch_seconds(trainer, (1, 3), repeats=1)
+    assert set(seconds) == {"1", "3"} and all(s > 0 for s in seconds.values())

@@ -109,6 +109,7 @@ def _error_line(capsys):
         (["--target-kl", "-0.1"], "--target-kl must be >= 0 (0: off)"),
         (["--min-std", "0"], "need 0 < --min-std < --max-std"),
         (["--head-scale", "0"], "--head-scale must be positive"),
+        (["--eval-batch", "0"], "--eval-batch must be positive"),
     ],
 )
 def test_bad_sizes_and_names_give_one_line_and_exit_2(args, message, capsys, tmp_path):
@@ -152,6 +153,32 @@ def test_resume_with_more_total_steps_extends_the_run_and_records_the_resume(
     assert config["total_steps"] == 8 * 4096  # the flags the run started with
     assert [resume["argv"] for resume in config["resumed"]] == [sys.argv]
     assert config["resumed"][0]["commit"] == config["provenance"]["commit"]
+
+
+def test_evaluations_run_in_batches_record_what_each_records_alone(finished_run, tmp_path, capsys):
+    """--eval-batch 4: the 9 evaluations in batches of 4, 4 and 1 (the last padded), each
+    recorded as after its own chunk; the run trains as without it, may be resumed with another
+    batch, and checkpoints after each batch."""
+    full_dir, full = finished_run
+    run_dir = tmp_path / "batched"
+    assert R.main(SMALL + ["--eval-batch", "4", "--run-dir", str(run_dir)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("| evaluated with its batch") == 9  # every chunk's line, and step 0's
+    assert [
+        line.split(":")[0].split()[-1] for line in printed.splitlines() if "after step" in line
+    ] == [f"{4096 * i:,}" for i in range(9)]
+    batched, alone = common.read_metrics(run_dir), common.read_metrics(full_dir)
+    assert [r["env_steps"] for r in batched] == [r["env_steps"] for r in alone]
+    for a, b in zip(batched, alone, strict=True):
+        for key in ("eval_return_mean", "eval_return_std", "eval_length_mean", "policy_loss"):
+            if key in b:  # the step-0 record holds the evaluation alone
+                assert a[key] == pytest.approx(b[key], rel=1e-4, abs=1e-6), key
+    chex.assert_trees_all_close(common_load(run_dir, full).params, full.params, rtol=1e-5)
+
+    assert (
+        R.main(["--resume", str(run_dir), "--total-steps", str(9 * 4096), "--eval-batch", "1"]) == 0
+    )
+    assert [r["env_steps"] for r in common.read_metrics(run_dir)] == [4096 * i for i in range(10)]
 
 
 def test_unknown_flag_and_bad_choice_exit_2_with_one_line(capsys):
