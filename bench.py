@@ -50,13 +50,18 @@ def timed(fn, *args, repeats: int):
     start = time.time()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_seconds = time.time() - start
-    jax.block_until_ready(compiled(*args))
+    return compile_seconds, median_seconds(lambda: compiled(*args), repeats)
+
+
+def median_seconds(call, repeats: int) -> float:
+    """The median seconds of `repeats` calls of call(), after one warm-up call."""
+    jax.block_until_ready(call())
     runs = []
     for _ in range(repeats):
         start = time.time()
-        jax.block_until_ready(compiled(*args))
+        jax.block_until_ready(call())
         runs.append(time.time() - start)
-    return compile_seconds, statistics.median(runs)
+    return statistics.median(runs)
 
 
 def env_only(task: str, num_envs: int, unroll: int, repeats: int, stagger: bool) -> dict:
@@ -430,13 +435,8 @@ def evaluation_batch_seconds(trainer, batches: tuple[int, ...], repeats: int) ->
         batched = trainer._replace(cfg=dataclasses.replace(trainer.cfg, eval_batch=batch))
         evaluate = common.compile_evaluate(batched, runners, sharding, replicated)
         inputs = common.evaluation_inputs(batched.cfg, [policy] * batch, [0] * batch, sharding)
-        jax.block_until_ready(evaluate(runners, *inputs))
-        runs = []
-        for _ in range(repeats):
-            start = time.time()
-            jax.block_until_ready(evaluate(runners, *inputs))
-            runs.append(time.time() - start)
-        seconds[str(batch)] = statistics.median(runs)
+        call = functools.partial(evaluate, runners, *inputs)
+        seconds[str(batch)] = median_seconds(call, repeats)
     return seconds
 
 
