@@ -71,11 +71,13 @@ GRID = "trukan-fixed rpo_trukan.py" "trukan-learnable rpo_trukan.py --learnable-
        "kan rpo_kan.py" "sinekan rpo_sinekan.py" "mlp rpo_mlp.py"
 HUMANOID_RESULTS ?= results/humanoid-paper
 BRAX_STEPS := 29491200
+# eight evaluations in one program: on an H100, 1.3 s each instead of 9.0 s (docs/performance.md)
+EVAL_BATCH := --eval-batch 8
 reproduce: install
 	for task in walk stand run; do for model in $(GRID); do \
 	  set -- $$model; dir=$(HUMANOID_RESULTS)/$$1-$$task; shift; \
-	  if [ -f $$dir/checkpoint.npz ]; then $(BIN)/python $$1 --resume $$dir || exit 1; \
-	  else $(BIN)/python "$$@" --task $$task --num-seeds 5 --run-dir $$dir || exit 1; fi; \
+	  if [ -f $$dir/checkpoint.npz ]; then $(BIN)/python $$1 --resume $$dir $(EVAL_BATCH) || exit 1; \
+	  else $(BIN)/python "$$@" --task $$task --num-seeds 5 $(EVAL_BATCH) --run-dir $$dir || exit 1; fi; \
 	done; done
 	dir=$(HUMANOID_RESULTS)/brax_ppo-walk; grep -qs '"env_steps": $(BRAX_STEPS),' $$dir/metrics.jsonl || \
 	  { rm -rf $$dir; $(BIN)/python brax_ppo.py --task walk --total-steps $(BRAX_STEPS) \

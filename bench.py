@@ -541,6 +541,9 @@ def run_summary(run_dir: Path, wall_s: float) -> dict:
     return {"train_sps": float(sps.replace(",", "")), "wall_s": wall_s}
 
 
+NAME_WIDTH = 36  # the table's first column: the longest row name fits
+
+
 def print_table(report: dict) -> None:
     env_sps = report["env_only"]["sps"]
     brax_sps = report.get("brax_ppo", {}).get("sps")
@@ -558,11 +561,11 @@ def print_table(report: dict) -> None:
     ]
     print(f"{report['device']}, {common.resolve_task(report['task'])}, {report['num_envs']} envs")
     print(
-        f"{'what':<30}{'steps/s':>11}{'x env':>7}{'x Brax':>8}{'compile s':>10}{'net ms':>8}"
-        f"{'(10-90%)':>16}{'x MLP':>7}{'params':>8}"
+        f"{'what':<{NAME_WIDTH}}{'steps/s':>11}{'x env':>7}{'x Brax':>8}{'compile s':>10}"
+        f"{'net ms':>8}{'(10-90%)':>16}{'x MLP':>7}{'params':>8}"
     )
     for name, speed, net in rows:
-        cells = [f"{name:<30}"]
+        cells = [f"{name:<{NAME_WIDTH}}"]
         if speed:
             cells += [
                 f"{speed['sps']:>11,.0f}",
@@ -583,7 +586,8 @@ def print_table(report: dict) -> None:
         print("".join(cells))
     for name, net in report.get("profile", {}).items():
         spread = f"({net['ms_p10']:.1f}-{net['ms_p90']:.1f})"
-        print(f"{'profile: ' + name:<58}{net['ms']:>8.2f}{spread:>16}{net['x_mlp']:>7.2f}")
+        label = "profile: " + name  # its ms under the rows' net ms
+        print(f"{label:<{NAME_WIDTH + 36}}{net['ms']:>8.2f}{spread:>16}{net['x_mlp']:>7.2f}")
     if "reset_cost" in report:
         cost = report["reset_cost"]
         print(
@@ -623,8 +627,10 @@ def print_table(report: dict) -> None:
             f"{ph['sps_with_eval']:,.0f} steps/s with it"
         )
         if "eval_batch_s" in ph:
+            chunk_s = ph["eval_s"] * (1 / ph["eval_share"] - 1)  # the training of one chunk
             cells = ", ".join(
-                f"{batch}: {s:.1f} s ({s / int(batch):.1f} s each)"
+                f"{batch}: {s:.1f} s ({s / int(batch):.1f} s each, "
+                f"{100 * s / int(batch) / (chunk_s + s / int(batch)):.0f}% of a chunk)"
                 for batch, s in ph["eval_batch_s"].items()
             )
             print(f"TruKAN-Fixed's evaluation program by --eval-batch: {cells}")

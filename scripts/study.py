@@ -154,7 +154,8 @@ STUDIES = {
         tasks=("WalkerWalk",),
     ),
     # The humanoid at the paper's size on a GPU (4096 envs, 128 eval episodes, 32M steps), one
-    # seed a cell, evaluated every 2M (an evaluation costs about as much as 2M steps of training)
+    # seed a cell, evaluated every 2M, eight evaluations in one program: on an H100 one alone
+    # costs about as much as 2M steps of training, one of eight a ninth of that
     "humanoid-gpu": Study(
         {
             "paper": "--preset paper",  # the std floored at walk's zeta, 0.1
@@ -166,7 +167,7 @@ STUDIES = {
         },
         models=TRUKAN,
         tasks=("walk",),
-        size="--num-seeds 1 --eval-every 2000000 --total-steps 32000000",
+        size="--num-seeds 1 --eval-every 2000000 --total-steps 32000000 --eval-batch 8",
     ),
 }
 

@@ -127,3 +127,16 @@ def test_the_evaluation_batch_timing_runs_the_runs_program_at_each_batch():
     trainer = bench.rpo_trukan.make_train(bench.rpo_trukan.Config(**SMALL_RUN, hidden=4))
     seconds = bench.evaluation_batch_seconds(trainer, (1, 3), repeats=1)
     assert set(seconds) == {"1", "3"} and all(s > 0 for s in seconds.values())
+
+
+def test_the_table_gives_each_evaluation_batchs_share_of_a_chunk(capsys):
+    # one evaluation of 9 s at half a chunk's wall time: 9 s of training a chunk; a batch of 8
+    # in 10.4 s is 1.3 s an evaluation, 1.3 / (9 + 1.3) = 13% of a chunk
+    phases = {"collect_ms": 300.0, "learn_ms": 6.0, "eval_s": 9.0, "eval_share": 0.5}
+    phases |= {"sps_with_eval": 1.0, "eval_batch_s": {"1": 9.0, "8": 10.4}}
+    report = {"device": "cpu", "task": "PointMass", "num_envs": 8, "phases": phases}
+    bench.print_table(report | {"env_only": {"sps": 100.0, "compile_s": 1.0}})
+    line = capsys.readouterr().out.splitlines()[-1]
+    assert line.endswith(
+        "1: 9.0 s (9.0 s each, 50% of a chunk), 8: 10.4 s (1.3 s each, 13% of a chunk)"
+    )

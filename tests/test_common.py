@@ -395,8 +395,9 @@ def _assert_ran_with(cell, module, argv):
             if saved.get("input_layer_norm", True)
             else "layernorm-hidden"
         )
+    # --eval-batch changes when the evaluations run, not what they measure (tested)
     for field in dataclasses.fields(cfg):
-        if field.name not in common.DERIVED_KEYS | {"run_dir"}:
+        if field.name not in common.DERIVED_KEYS | {"run_dir", "eval_batch"}:
             assert saved.get(field.name, field.default) == getattr(cfg, field.name), (
                 str(cell),
                 field.name,
