@@ -66,6 +66,7 @@ def setting_cells(study: Study, setting: str) -> tuple[str, tuple[str, ...], tup
 TRUKAN = ("trukan-fixed",)
 MLP = ("mlp",)
 SINEKAN = ("sinekan",)
+KANS = tuple(model for model in MODELS if model != "mlp")
 POINTMASS = ("PointMass",)
 TWO_TASKS = ("PointMass", "CartpoleSwingup")
 
@@ -147,6 +148,8 @@ STUDIES = {
         {
             "tuned+ent0": "--preset tuned --ent-coef 0",  # no entropy bonus
             "tuned+squash": "--preset tuned --squash tanh",  # no clip: Brax PPO's squash
+            # and without tuned's tanh of the mean, under the squash a second tanh
+            "tuned+squash+free-mean": "--preset tuned --squash tanh --no-tanh-mean",
             "tuned+softplus": "--preset tuned --std-param softplus",  # no upper bound
             "tuned+raw-adv": "--preset tuned --no-normalize-advantages",
         },
@@ -164,6 +167,9 @@ STUDIES = {
             # Brax PPO's tanh-squashed Gaussian, the setting with the highest return at equal
             # steps on TruKAN-Fixed, for every model
             "tuned+squash": Only("--preset tuned --squash tanh", tuple(MODELS)),
+            # the KANs' mean without tuned's tanh, which under the squash is a second one: a
+            # mean action of at most tanh(1) = 0.762 (the MLP's is not bounded)
+            "tuned+squash+free-mean": Only("--preset tuned --squash tanh --no-tanh-mean", KANS),
         },
         models=TRUKAN,
         tasks=("walk",),
