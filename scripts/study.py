@@ -8,7 +8,8 @@
 
 Each cell is results/STUDY/SETTING/MODEL-TASK[-sN] (config.json, metrics.jsonl; its
 checkpoint is not committed). A finished cell is skipped, an unfinished one resumed from its
-checkpoint, so a study stopped at any point is continued by running the same command. A cell
+checkpoint, so a study stopped at any point is continued by running the same command; an
+unfinished cell with evaluations but no checkpoint (a fresh clone's) is refused, not wiped. A cell
 is one program, by default at the CPU grid's size (3 seeds, 64 envs, 16 eval episodes every
 61,440 steps, 307,200 steps). Its table:
 python analyze.py table --by-setting results/STUDY/*/*
@@ -207,9 +208,18 @@ def train_cell(run_dir: Path, command: list[str]) -> int:
     if finished(run_dir):
         print(f"{run_dir}: finished", flush=True)
         return 0
+    metrics = run_dir / "metrics.jsonl"
     if (run_dir / "checkpoint.npz").exists():
         command = [command[0], command[1], "--resume", str(run_dir)]
-    elif run_dir.exists():  # a start that died before its first checkpoint
+    elif metrics.exists() and metrics.read_text().strip():  # committed results, say
+        print(
+            f"error: {run_dir} holds evaluations but no checkpoint to resume from; "
+            "move it away to train the cell anew",
+            file=sys.stderr,
+            flush=True,
+        )
+        return 2
+    elif run_dir.exists():  # a start that died before its first evaluation
         for path in run_dir.iterdir():
             path.unlink()
     label = "/".join(run_dir.parts[-3:])

@@ -382,6 +382,27 @@ def test_every_committed_study_cell_ran_with_the_flags_study_py_gives_it():
     assert cells >= 43  # the ablation's cells at least
 
 
+def test_a_study_cell_with_evaluations_and_no_checkpoint_is_kept_and_refused(tmp_path, capsys):
+    # a fresh clone's unfinished cells hold committed metrics but no checkpoint: the study
+    # must not wipe them to start over; a start that died before any evaluation is cleared
+    study = load_study_script()
+    marker = tmp_path / "trained"
+    command = [sys.executable, "-c", f"open({str(marker)!r}, 'w')"]
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "config.json").write_text(json.dumps({"total_steps": 10}))
+    (kept / "metrics.jsonl").write_text(json.dumps({"env_steps": 0}) + "\n")
+    assert study.train_cell(kept, command) == 2
+    assert "holds evaluations but no checkpoint" in capsys.readouterr().err
+    assert sorted(p.name for p in kept.iterdir()) == ["config.json", "metrics.jsonl"]
+    assert not marker.exists()
+    died = tmp_path / "died"
+    died.mkdir()
+    (died / "config.json").write_text(json.dumps({"total_steps": 10}))
+    assert study.train_cell(died, command) == 0
+    assert marker.exists() and not any(died.iterdir())
+
+
 def _assert_ran_with(cell, module, argv):
     """cell's config.json holds the flags that argv gives module. A flag newer than the run is
     missing from it and counts at its default, which keeps the behaviour from before the flag."""
