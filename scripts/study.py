@@ -159,7 +159,7 @@ STUDIES = {
     ),
     # The humanoid at the paper's size on a GPU (4096 envs, 128 eval episodes, 32M steps), one
     # seed a cell, evaluated every 2M, eight evaluations in one program: on an H100 one alone
-    # costs about as much as 2M steps of training, one of eight a ninth of that
+    # costs 0.84x the training of 2M steps, one of eight 0.12x (docs/performance.md)
     "humanoid-gpu": Study(
         {
             "paper": "--preset paper",  # the std floored at walk's zeta, 0.1
