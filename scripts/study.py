@@ -70,6 +70,8 @@ SINEKAN = ("sinekan",)
 KANS = tuple(model for model in MODELS if model != "mlp")
 POINTMASS = ("PointMass",)
 TWO_TASKS = ("PointMass", "CartpoleSwingup")
+SQUASH_MODELS = ("trukan-fixed", "kan")
+SQUASH_TASKS = ("WalkerWalk", "PointMass")
 
 
 STUDIES = {
@@ -148,9 +150,13 @@ STUDIES = {
     "std": Study(
         {
             "tuned+ent0": "--preset tuned --ent-coef 0",  # no entropy bonus
-            "tuned+squash": "--preset tuned --squash tanh",  # no clip: Brax PPO's squash
-            # and without tuned's tanh of the mean, under the squash a second tanh
-            "tuned+squash+free-mean": "--preset tuned --squash tanh --no-tanh-mean",
+            # no clip: Brax PPO's squash; and without tuned's tanh of the KANs' mean, under the
+            # squash a second tanh. Also on PointMass and for KAN, whose seeds an unbounded mean
+            # lost under the clip (tuning.md)
+            "tuned+squash": Only("--preset tuned --squash tanh", SQUASH_MODELS, SQUASH_TASKS),
+            "tuned+squash+free-mean": Only(
+                "--preset tuned --squash tanh --no-tanh-mean", SQUASH_MODELS, SQUASH_TASKS
+            ),
             "tuned+softplus": "--preset tuned --std-param softplus",  # no upper bound
             "tuned+raw-adv": "--preset tuned --no-normalize-advantages",
         },
