@@ -628,12 +628,14 @@ def print_table(report: dict) -> None:
         )
         if "eval_batch_s" in ph:
             chunk_s = ph["eval_s"] * (1 / ph["eval_share"] - 1)  # the training of one chunk
-            cells = ", ".join(
-                f"{batch}: {s:.1f} s ({s / int(batch):.1f} s each, "
-                f"{100 * s / int(batch) / (chunk_s + s / int(batch)):.0f}% of a chunk)"
-                for batch, s in ph["eval_batch_s"].items()
-            )
-            print(f"TruKAN-Fixed's evaluation program by --eval-batch: {cells}")
+            cells = []
+            for batch, seconds in ph["eval_batch_s"].items():
+                each = seconds / int(batch)
+                share = each / (chunk_s + each)
+                cells.append(
+                    f"{batch}: {seconds:.1f} s ({each:.1f} s each, {100 * share:.0f}% of a chunk)"
+                )
+            print(f"TruKAN-Fixed's evaluation program by --eval-batch: {', '.join(cells)}")
 
 
 def previous_report(path: str, report: dict) -> dict:
