@@ -18,9 +18,11 @@ import json
 import math
 import os
 import platform
+import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import types
 import typing
@@ -1278,11 +1280,40 @@ def finish_run(trainer: Any, run: RunLog) -> None:
     run.log(f"done in {format_seconds(time.time() - run.start)}; wrote {run.run_dir}")
 
 
+class RunStopped(Exception):
+    """The run stopped early on SIGTERM, with every finished chunk evaluated and checkpointed."""
+
+
+class StopOnSigterm:
+    """While active, SIGTERM (what `timeout`, Slurm and Kubernetes send before they kill) sets
+    `requested` instead of killing: the loop then stops after the chunk it is training, so the
+    chunks that wait for their --eval-batch are evaluated and checkpointed, not lost. Only in a
+    single-process run's main thread: hosts that stopped at different chunks would deadlock in
+    their next collective, so with several processes SIGTERM kills as before."""
+
+    def __init__(self):
+        self.requested = False
+        self.previous = None
+
+    def __enter__(self) -> StopOnSigterm:
+        if jax.process_count() == 1 and threading.current_thread() is threading.main_thread():
+            self.previous = signal.signal(signal.SIGTERM, self.request)
+        return self
+
+    def request(self, signum: int, frame: Any) -> None:
+        self.requested = True
+
+    def __exit__(self, *exc_info) -> None:
+        if self.previous is not None:
+            signal.signal(signal.SIGTERM, self.previous)
+
+
 def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
     """The Python loop between evaluations: train a chunk, evaluate, checkpoint, log. All seeds
     run in one jitted program (vmap). With resume, the run continues from RUN_DIR/checkpoint.npz
     (params, optimiser states, normalisers, env states, rngs, metrics so far) and ends exactly as
-    if uninterrupted. Every process computes; process 0 alone writes files and console lines."""
+    if uninterrupted. A SIGTERM stops it after the chunk it is training (StopOnSigterm). Every
+    process computes; process 0 alone writes files and console lines."""
     # The persistent compilation cache keys on the names JAX gives a program's private
     # functions, which count what its in-memory trace caches hold (jax-ml/jax#38828): from empty
     # caches a second run in one process (a test, a notebook) reuses the first's compiled code.
@@ -1299,12 +1330,26 @@ def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:
     run.log(f"compiled in {run.compile_seconds:.1f}s")
     if not history:  # the untrained policy: every curve and table starts at step 0
         run.record(runner, 0, {}, 0.0)
-    for chunk in range(done_chunks, num_chunks(trainer.cfg)):
-        chunk_start = time.time()
-        runner, metrics = train_chunk(runner)
-        run.record(runner, chunk + 1, fetch(metrics), time.time() - chunk_start)
+    with StopOnSigterm() as stop:
+        for chunk in range(done_chunks, num_chunks(trainer.cfg)):
+            chunk_start = time.time()
+            runner, metrics = train_chunk(runner)
+            run.record(runner, chunk + 1, fetch(metrics), time.time() - chunk_start)
+            if stop.requested and chunk + 1 < num_chunks(trainer.cfg):
+                stop_early(run, runner, chunk + 1)
     finish_run(trainer, run)
     return runner, run_dir
+
+
+def stop_early(run: RunLog, runner: Any, chunks_done: int) -> None:
+    """Evaluate the chunks that wait for their batch, checkpoint, and raise RunStopped."""
+    if run.pending:
+        run.evaluate_pending(runner)
+    env_steps = chunks_done * steps_per_chunk(run.cfg)
+    raise RunStopped(
+        f"SIGTERM: stopped after chunk {chunks_done} of {num_chunks(run.cfg)} (env step "
+        f"{env_steps:,}), evaluated and checkpointed; continue with --resume {run.run_dir}"
+    )
 
 
 def run_main(
@@ -1315,7 +1360,8 @@ def run_main(
     argv: list[str] | None = None,
 ) -> int:
     """An rpo_*.py file's command line: parse, resume or start, train; 0, or 2 with one
-    `error:` line for bad input, a refused resume or a non-finite run."""
+    `error:` line for bad input, a refused resume or a non-finite run, or 143 with one
+    `stopped:` line after a SIGTERM stopped it early (StopOnSigterm)."""
     cfg, given, resume, distributed = parse_args(config_cls, argv, description, presets)
     try:
         if cfg.run_dir and not resume:  # before the envs are built; with --distributed every
@@ -1332,6 +1378,9 @@ def run_main(
         train(make_train(cfg), resume=bool(resume))
     except CLI_ERRORS as err:
         return report_error(err)
+    except RunStopped as stopped:
+        print(f"stopped: {stopped}", file=sys.stderr)
+        return 128 + signal.SIGTERM  # a shell's status for a process that SIGTERM ended
     return 0
 
 
