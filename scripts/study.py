@@ -8,7 +8,8 @@
 
 Each cell is results/STUDY/SETTING/MODEL-TASK[-sN] (config.json, metrics.jsonl; its
 checkpoint is not committed). A finished cell is skipped, an unfinished one resumed from its
-checkpoint, so a study stopped at any point is continued by running the same command; an
+checkpoint, so a study stopped at any point is continued by running the same command (on
+SIGTERM the running cells stop after their chunk, checkpointed, and no other starts); an
 unfinished cell with evaluations but no checkpoint (a fresh clone's) is refused, not wiped. A cell
 is one program, by default at the CPU grid's size (3 seeds, 64 envs, 16 eval episodes every
 61,440 steps, 307,200 steps). Its table:
@@ -22,6 +23,7 @@ import concurrent.futures
 import json
 import os
 import shlex
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -209,8 +211,29 @@ def finished(run_dir: Path) -> bool:
     return bool(lines) and json.loads(lines[-1])["env_steps"] >= total
 
 
-def train_cell(run_dir: Path, command: list[str]) -> int:
-    """Train (or resume) one cell, each line it prints prefixed with its name."""
+class RunningCells:
+    """The cells' trainer processes while they run. A SIGTERM to the study (a time limit,
+    scancel) goes on to each of them, which stops after the chunk it trains with its
+    evaluations checkpointed (common.StopOnSigterm); the study starts no cell after it."""
+
+    def __init__(self):
+        self.processes: set[subprocess.Popen] = set()
+        self.stopping = False
+
+    def stop(self, signum: int, frame) -> None:
+        self.stopping = True
+        for process in list(self.processes):  # list(): one step under the GIL
+            process.send_signal(signal.SIGTERM)
+
+
+CELLS = RunningCells()
+
+
+def train_cell(run_dir: Path, command: list[str], cells: RunningCells = CELLS) -> int:
+    """Train (or resume) one cell, each line it prints prefixed with its name; 143 unstarted
+    once the study is stopping."""
+    if cells.stopping:
+        return 128 + signal.SIGTERM
     if finished(run_dir):
         print(f"{run_dir}: finished", flush=True)
         return 0
@@ -237,8 +260,12 @@ def train_cell(run_dir: Path, command: list[str]) -> int:
     with subprocess.Popen(
         command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     ) as process:
+        cells.processes.add(process)
+        if cells.stopping:  # a SIGTERM between the check above and the line before
+            process.send_signal(signal.SIGTERM)
         for line in process.stdout:
             print(f"{label}: {line}", end="", flush=True)
+    cells.processes.discard(process)
     return process.returncode
 
 
@@ -282,8 +309,15 @@ def main(argv: list[str] | None = None) -> int:
         for _, command in cells:
             print(shlex.join(command[1:]))
         return 0
+    signal.signal(signal.SIGTERM, CELLS.stop)
     with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
         codes = list(pool.map(lambda cell: train_cell(*cell), cells))
+    if CELLS.stopping:
+        print(
+            "stopped: SIGTERM: the running cells checkpointed; the same command continues",
+            file=sys.stderr,
+        )
+        return 128 + signal.SIGTERM
     failed = [str(run_dir) for (run_dir, _), code in zip(cells, codes, strict=True) if code]
     if failed:
         print(f"error: {len(failed)} cell(s) failed: {', '.join(failed)}", file=sys.stderr)

@@ -6,8 +6,11 @@ import dataclasses
 import importlib.util
 import json
 import os
+import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import chex
@@ -401,6 +404,41 @@ def test_a_study_cell_with_evaluations_and_no_checkpoint_is_kept_and_refused(tmp
     (died / "config.json").write_text(json.dumps({"total_steps": 10}))
     assert study.train_cell(died, command) == 0
     assert marker.exists() and not any(died.iterdir())
+
+
+def test_a_sigterm_to_the_study_stops_its_running_cells_and_starts_no_other(tmp_path, capsys):
+    # the study passes SIGTERM on to a cell's trainer, which stops itself (exit 143) while the
+    # study still prints its lines; a cell after it is not started
+    study = load_study_script()
+    cells = study.RunningCells()
+    ready = tmp_path / "ready"
+    trainer = (
+        "import signal, sys, time\n"
+        "def stop(*_):\n"
+        "    print('stopping after its chunk', flush=True)\n"
+        "    sys.exit(143)\n"
+        "signal.signal(signal.SIGTERM, stop)\n"
+        f"open({str(ready)!r}, 'w')\n"
+        "time.sleep(120)\n"
+    )
+    codes = []
+    cell = threading.Thread(
+        target=lambda: codes.append(
+            study.train_cell(tmp_path / "running", [sys.executable, "-c", trainer], cells)
+        )
+    )
+    cell.start()
+    deadline = time.time() + 60
+    while not ready.exists() and time.time() < deadline:
+        time.sleep(0.05)
+    cells.stop(signal.SIGTERM, None)
+    cell.join(timeout=60)
+    assert codes == [143]
+    assert "running: stopping after its chunk" in capsys.readouterr().out
+    marker = tmp_path / "trained"
+    later = [sys.executable, "-c", f"open({str(marker)!r}, 'w')"]
+    assert study.train_cell(tmp_path / "later", later, cells) == 143
+    assert not marker.exists() and not cells.processes
 
 
 def _assert_ran_with(cell, module, argv):
