@@ -10,6 +10,7 @@ finished runs (plot, table, edges, video) are analyze.py, which imports this fil
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import ctypes.util
 import dataclasses
 import functools
@@ -1224,13 +1225,15 @@ def header_lines(trainer: Any, config: dict, run_dir: Path, done_chunks: int | N
 
 def compile_programs(trainer: Any, runner: Any, sharding: Any, replicated: Any):
     """(train_chunk, evaluate), jitted for these shardings and compiled ahead of the loop (so
-    the first chunk's time is training, not compiling); train_chunk vmapped over the seeds."""
-    train_chunk = (
-        jax.jit(jax.vmap(trainer.train_chunk), out_shardings=(sharding, replicated))
-        .lower(runner)
-        .compile()
-    )
-    return train_chunk, compile_evaluate(trainer, runner, sharding, replicated)
+    the first chunk's time is training, not compiling); train_chunk vmapped over the seeds.
+    XLA compiles without the GIL, so train_chunk compiles in a thread while this one traces
+    and compiles evaluate; both trace here, in one order, for the persistent cache's names."""
+    chunks = jax.jit(jax.vmap(trainer.train_chunk), out_shardings=(sharding, replicated))
+    lowered = chunks.lower(runner)
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        train_chunk = pool.submit(lowered.compile)
+        evaluate = compile_evaluate(trainer, runner, sharding, replicated)
+        return train_chunk.result(), evaluate
 
 
 def compile_evaluate(trainer: Any, runner: Any, sharding: Any, replicated: Any) -> Callable:
