@@ -70,46 +70,6 @@ def test_a_run_killed_with_sigkill_and_resumed_ends_with_the_same_parameters(
     )
 
 
-def test_a_sigterm_stops_the_run_after_its_chunk_with_the_waiting_evaluations_kept(
-    finished_run, tmp_path
-):
-    """--eval-batch 4 and SIGTERM after chunk 2: the run evaluates what waits for its batch,
-    checkpoints there and exits 143, instead of dying with chunks 1-2 untested and unsaved;
-    resumed, it ends as the uninterrupted run."""
-    full_dir, full = finished_run
-    run_dir = tmp_path / "terminated"
-    proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "rpo_trukan.py"), *SMALL, "--eval-batch", "4"]
-        + ["--run-dir", str(run_dir)],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    for line in proc.stdout:  # chunk 2's progress line: its evaluation waits for its batch
-        if f"steps {8192:>12,} |" in line:
-            os.kill(proc.pid, signal.SIGTERM)
-            break
-    proc.stdout.read()
-    assert proc.wait(timeout=300) == 143
-    stopped = proc.stderr.read().strip().splitlines()[-1]
-    assert stopped.startswith("stopped: SIGTERM: stopped after chunk ") and str(run_dir) in stopped
-    chunks_done = int(stopped.split("after chunk ")[1].split()[0])
-    assert 2 <= chunks_done < 8
-    records = common.read_metrics(run_dir)
-    assert [r["env_steps"] for r in records] == [4096 * i for i in range(chunks_done + 1)]
-    _, meta = common.load_checkpoint(run_dir / "checkpoint.npz", full)
-    assert meta["env_steps"] == 4096 * chunks_done
-
-    assert R.main(["--resume", str(run_dir)]) == 0
-    chex.assert_trees_all_close(common_load(run_dir, full).params, full.params, rtol=1e-5)
-    resumed, alone = common.read_metrics(run_dir), common.read_metrics(full_dir)
-    assert [r["env_steps"] for r in resumed] == [r["env_steps"] for r in alone]
-    assert [r["eval_return_mean"] for r in resumed] == pytest.approx(
-        [r["eval_return_mean"] for r in alone], rel=1e-4
-    )
-
-
 def test_a_nan_stops_the_run_naming_the_step_and_keeps_the_last_checkpoint(
     finished_run, tmp_path, capsys
 ):
@@ -219,6 +179,47 @@ def test_evaluations_run_in_batches_record_what_each_records_alone(finished_run,
         R.main(["--resume", str(run_dir), "--total-steps", str(9 * 4096), "--eval-batch", "1"]) == 0
     )
     assert [r["env_steps"] for r in common.read_metrics(run_dir)] == [4096 * i for i in range(10)]
+
+
+def test_a_sigterm_stops_the_run_after_its_chunk_with_the_waiting_evaluations_kept(
+    finished_run, tmp_path
+):
+    """--eval-batch 4 and SIGTERM after chunk 2: the run evaluates what waits for its batch,
+    checkpoints there and exits 143, instead of dying with chunks 1-2 unevaluated and unsaved;
+    resumed, it ends as the uninterrupted run. (After the test above: its programs come from
+    the persistent cache.)"""
+    full_dir, full = finished_run
+    run_dir = tmp_path / "terminated"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "rpo_trukan.py"), *SMALL, "--eval-batch", "4"]
+        + ["--run-dir", str(run_dir)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    for line in proc.stdout:  # chunk 2's progress line: its evaluation waits for its batch
+        if f"steps {8192:>12,} |" in line:
+            os.kill(proc.pid, signal.SIGTERM)
+            break
+    proc.stdout.read()
+    assert proc.wait(timeout=300) == 143
+    stopped = proc.stderr.read().strip().splitlines()[-1]
+    assert stopped.startswith("stopped: SIGTERM: stopped after chunk ") and str(run_dir) in stopped
+    chunks_done = int(stopped.split("after chunk ")[1].split()[0])
+    assert 2 <= chunks_done < 8
+    records = common.read_metrics(run_dir)
+    assert [r["env_steps"] for r in records] == [4096 * i for i in range(chunks_done + 1)]
+    _, meta = common.load_checkpoint(run_dir / "checkpoint.npz", full)
+    assert meta["env_steps"] == 4096 * chunks_done
+
+    assert R.main(["--resume", str(run_dir)]) == 0
+    chex.assert_trees_all_close(common_load(run_dir, full).params, full.params, rtol=1e-5)
+    resumed, alone = common.read_metrics(run_dir), common.read_metrics(full_dir)
+    assert [r["env_steps"] for r in resumed] == [r["env_steps"] for r in alone]
+    assert [r["eval_return_mean"] for r in resumed] == pytest.approx(
+        [r["eval_return_mean"] for r in alone], rel=1e-4
+    )
 
 
 def test_unknown_flag_and_bad_choice_exit_2_with_one_line(capsys):
