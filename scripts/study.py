@@ -227,13 +227,14 @@ class RunningCells:
 
 
 CELLS = RunningCells()
+STOPPED = 128 + signal.SIGTERM  # a shell's status for a process that SIGTERM ended
 
 
 def train_cell(run_dir: Path, command: list[str], cells: RunningCells = CELLS) -> int:
     """Train (or resume) one cell, each line it prints prefixed with its name; 143 unstarted
     once the study is stopping."""
     if cells.stopping:
-        return 128 + signal.SIGTERM
+        return STOPPED
     if finished(run_dir):
         print(f"{run_dir}: finished", flush=True)
         return 0
@@ -314,10 +315,11 @@ def main(argv: list[str] | None = None) -> int:
         codes = list(pool.map(lambda cell: train_cell(*cell), cells))
     if CELLS.stopping:
         print(
-            "stopped: SIGTERM: the running cells checkpointed; the same command continues",
+            "stopped: SIGTERM: the running cells stopped after their chunk with a checkpoint "
+            "(or while compiling, with nothing to lose); the same command continues",
             file=sys.stderr,
         )
-        return 128 + signal.SIGTERM
+        return STOPPED
     failed = [str(run_dir) for (run_dir, _), code in zip(cells, codes, strict=True) if code]
     if failed:
         print(f"error: {len(failed)} cell(s) failed: {', '.join(failed)}", file=sys.stderr)
