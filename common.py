@@ -1443,6 +1443,9 @@ def draw_curve(ax: Any, model: str, curves: list, records: list[dict]) -> None:
     ax.fill_between(steps / 1e6, low, high, color=line.get_color(), alpha=0.2)
 
 
+LEGEND_INSIDE_MAX = 6  # curves a panel's legend can list inside it without hiding one
+
+
 def panel_title(task: str, model: str | None = None, seeds: int = 1) -> str:
     """The task's env name; with one model, "MODEL on TASK, N seeds"."""
     name = HUMANOID_TASKS.get(task, task)
@@ -1457,7 +1460,10 @@ def finish_axes(ax: Any, title: str, ylabel: str) -> None:
     ax.set_title(title, fontsize=10)
     ax.set(xlabel="environment steps (millions)", ylabel=ylabel)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if len(ax.get_lines()) > LEGEND_INSIDE_MAX:  # below the axes, where it hides no curve
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2))
+    else:
+        ax.legend(fontsize=8)
 
 
 def plot_learning_curve(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -> None:

@@ -300,6 +300,20 @@ def test_a_runs_curve_says_whether_it_evaluated_the_mean_or_a_sampled_action(tmp
     ]
 
 
+def test_a_legend_too_long_for_its_panel_goes_below_the_axes():
+    plt = common.pyplot()
+    for curves in (common.LEGEND_INSIDE_MAX, common.LEGEND_INSIDE_MAX + 1):
+        fig, ax = plt.subplots()
+        for i in range(curves):
+            ax.plot([0, 1], [i, i], label=f"curve {i}")
+        common.finish_axes(ax, "title", "return")
+        fig.canvas.draw()
+        legend_top = ax.get_legend().get_window_extent().y1
+        axes_bottom = ax.get_window_extent().y0
+        assert (legend_top < axes_bottom) == (curves > common.LEGEND_INSIDE_MAX)
+        plt.close(fig)
+
+
 def test_common_imports_no_analysis_or_algorithm_file():
     # common.py is the ground floor: analyze.py and the rpo files import it, never the other way
     tree = ast.parse(Path(common.__file__).read_text())
