@@ -1296,19 +1296,23 @@ class StopOnSigterm:
 
     def __init__(self):
         self.requested = False
+        self.installed = False
         self.previous = None
 
     def __enter__(self) -> StopOnSigterm:
         if jax.process_count() == 1 and threading.current_thread() is threading.main_thread():
             self.previous = signal.signal(signal.SIGTERM, self.request)
+            self.installed = True
         return self
 
     def request(self, signum: int, frame: Any) -> None:
         self.requested = True
 
     def __exit__(self, *exc_info) -> None:
-        if self.previous is not None:
-            signal.signal(signal.SIGTERM, self.previous)
+        if self.installed:  # None: the handler before was not Python's; the default is closest
+            signal.signal(
+                signal.SIGTERM, signal.SIG_DFL if self.previous is None else self.previous
+            )
 
 
 def train(trainer: Any, resume: bool = False) -> tuple[Any, Path]:

@@ -306,3 +306,16 @@ def test_distributed_into_an_existing_run_dir_is_refused_by_every_process(finish
     )
     assert host.returncode == 2
     assert "already exists" in host.stderr.strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize("before", [print, None])
+def test_the_sigterm_stop_gives_back_the_handler_it_replaced(monkeypatch, before):
+    """Python's handler, or the default where the one before was installed outside Python
+    (signal.signal then returns None): after a run SIGTERM is no longer the stop's."""
+    installed = []
+    monkeypatch.setattr(
+        common.signal, "signal", lambda signum, handler: installed.append(handler) or before
+    )
+    with common.StopOnSigterm() as stop:
+        assert installed == [stop.request]
+    assert installed == [stop.request, signal.SIG_DFL if before is None else before]
