@@ -81,13 +81,16 @@ def plot_runs(run_dirs: list[str], out: str, by_setting: bool = False) -> None:
     curves = cell_curves(runs)
     plt = common.pyplot()
     tasks = sorted({task for task, _ in curves}, key=task_order)
-    most = max(sum(curve_task == task for curve_task, _ in curves) for task in tasks)
+    rows_of = {
+        task: sorted(row for curve_task, row in curves if curve_task == task) for task in tasks
+    }
+    most = max(len(rows) for rows in rows_of.values())
     legend_below = 0.18 * most if most > common.LEGEND_INSIDE_MAX else 0.0  # inches
     fig, axes = plt.subplots(
         1, len(tasks), figsize=(5 * len(tasks), 4 + legend_below), squeeze=False
     )
     for ax, task in zip(axes[0], tasks, strict=True):
-        rows = sorted(row for curve_task, row in curves if curve_task == task)
+        rows = rows_of[task]
         for row in rows:
             common.draw_curve(ax, row, curves[(task, row)], runs[(task, row)][0].records)
         title = common.panel_title(task)
