@@ -173,8 +173,8 @@ STUDIES = {
             "paper": "--preset paper",  # the std floored at walk's zeta, 0.1
             "paper+no-floor": "--preset paper --min-std 0.001",  # free to fall below zeta
             "tuned": "--preset tuned",
-            # Brax PPO's tanh-squashed Gaussian, the setting with the highest return at equal
-            # steps on TruKAN-Fixed, for every model
+            # Brax PPO's tanh-squashed Gaussian, the setting whose std stays off its bound on
+            # TruKAN-Fixed, for every model
             "tuned+squash": Only("--preset tuned --squash tanh", tuple(MODELS)),
             # the KANs' mean without tuned's tanh, which under the squash is a second one: a
             # mean action of at most tanh(1) = 0.762 (the MLP's is not bounded)
@@ -282,7 +282,8 @@ def main(argv: list[str] | None = None) -> int:
         "--first-seed",
         type=int,
         default=0,
-        help="seeds first-seed .. first-seed + 2 (cells named -sN when N > 0)",
+        help="each cell's first seed: it trains the study's --num-seeds from there (3 on the CPU "
+        "studies, 1 on humanoid-gpu); cells are named -sN when N > 0",
     )
     parser.add_argument("--jobs", type=int, default=1, help="cells trained side by side")
     parser.add_argument(
