@@ -441,8 +441,8 @@ def evaluation_batch_seconds(trainer, batches: tuple[int, ...], repeats: int) ->
 
 
 def trainer_phases(task: str, num_envs: int, unroll: int, repeats: int) -> dict:
-    """Where TruKAN-Fixed's time goes: one rollout + GAE, one update (all epochs), one eval,
-    and its run's evaluation program at each EVAL_BATCHES --eval-batch."""
+    """Where TruKAN-Fixed's time goes: one rollout + GAE, one update (all epochs), and its
+    run's evaluation program at each EVAL_BATCHES --eval-batch (at 1: one evaluation)."""
     trainer = rpo_trukan.make_train(
         rpo_trukan.Config(task=task, num_envs=num_envs, unroll_length=unroll)
     )
@@ -451,11 +451,12 @@ def trainer_phases(task: str, num_envs: int, unroll: int, repeats: int) -> dict:
     _, collect_s = timed(trainer.collect, runner, repeats=repeats)
     _, batch, _ = jax.jit(trainer.collect)(runner)
     _, learn_s = timed(trainer.learn, runner.params, runner.opt_state, batch, key, repeats=repeats)
-    _, eval_s = timed(trainer.evaluate, runner, key, repeats=1)
+    eval_batch_s = evaluation_batch_seconds(trainer, EVAL_BATCHES, repeats=1)
+    eval_s = eval_batch_s["1"]  # one evaluation, as a run at --eval-batch 1 calls it
     cfg = trainer.cfg
     chunk_s = cfg.iterations_per_chunk * (collect_s + learn_s)
     return {
-        "eval_batch_s": evaluation_batch_seconds(trainer, EVAL_BATCHES, repeats=1),
+        "eval_batch_s": eval_batch_s,
         "collect_ms": 1e3 * collect_s,
         "learn_ms": 1e3 * learn_s,
         "eval_s": eval_s,
