@@ -84,8 +84,7 @@ def plot_runs(run_dirs: list[str], out: str, by_setting: bool = False) -> None:
     rows_of = {
         task: sorted(row for curve_task, row in curves if curve_task == task) for task in tasks
     }
-    most = max(len(rows) for rows in rows_of.values())
-    legend_below = 0.18 * most if most > common.LEGEND_INSIDE_MAX else 0.0  # inches
+    legend_below = common.legend_room(max(len(rows) for rows in rows_of.values()))
     fig, axes = plt.subplots(
         1, len(tasks), figsize=(5 * len(tasks), 4 + legend_below), squeeze=False
     )

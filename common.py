@@ -1450,6 +1450,12 @@ def draw_curve(ax: Any, model: str, curves: list, records: list[dict]) -> None:
 LEGEND_INSIDE_MAX = 6  # curves a panel's legend can list inside it without hiding one
 
 
+def legend_room(curves: int) -> float:
+    """The inches a figure grows by so that a panel's legend of `curves` rows fits below it,
+    where finish_axes puts a legend of more than LEGEND_INSIDE_MAX; 0 for one inside."""
+    return 0.18 * curves if curves > LEGEND_INSIDE_MAX else 0.0
+
+
 def panel_title(task: str, model: str | None = None, seeds: int = 1) -> str:
     """The task's env name; with one model, "MODEL on TASK, N seeds"."""
     name = HUMANOID_TASKS.get(task, task)
