@@ -74,6 +74,7 @@ POINTMASS = ("PointMass",)
 TWO_TASKS = ("PointMass", "CartpoleSwingup")
 SQUASH_MODELS = ("trukan-fixed", "kan")
 SQUASH_TASKS = ("WalkerWalk", "PointMass")
+HUMANOIDS = ("stand", "walk", "run")
 
 
 STUDIES = {
@@ -174,8 +175,8 @@ STUDIES = {
             "paper+no-floor": "--preset paper --min-std 0.001",  # free to fall below zeta
             "tuned": "--preset tuned",
             # Brax PPO's tanh-squashed Gaussian, the setting whose std stays off its bound on
-            # TruKAN-Fixed, for every model
-            "tuned+squash": Only("--preset tuned --squash tanh", tuple(MODELS)),
+            # TruKAN-Fixed, for every model and humanoid
+            "tuned+squash": Only("--preset tuned --squash tanh", tuple(MODELS), HUMANOIDS),
             # the KANs' mean without tuned's tanh, which under the squash is a second one: a
             # mean action of at most tanh(1) = 0.762 (the MLP's is not bounded)
             "tuned+squash+free-mean": Only("--preset tuned --squash tanh --no-tanh-mean", KANS),
