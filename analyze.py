@@ -68,22 +68,73 @@ def cell_curves(
     }
 
 
+# What `plot --metric` can draw -> its axis label. Besides the eval return, the training
+# metrics a trainer logs with each evaluation: each the mean over the chunk before it.
+METRICS = {
+    "eval_return": "eval episode return (RPO: mean action)",
+    "std": "policy std (mean over actions)",
+    "entropy": "policy entropy",
+    "approx_kl": "approx-KL",
+    "clip_fraction": "clip fraction",
+    "explained_variance": "critic's explained variance",
+}
+
+
+def metric_curves(
+    runs: dict[tuple[str, str], list[Run]], metric: str
+) -> dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]]:
+    """{(task, row): [(env_steps, metric) per run and seed]} of a training metric that the
+    trainer logs with each evaluation (a per-action one averaged over the actions). A row
+    whose records lack it is an error: Brax PPO's runs log no std, for one."""
+    curves = {}
+    for key, runs_of_key in runs.items():
+        curves[key] = []
+        for run in runs_of_key:
+            by_seed: dict[Any, list[dict]] = {}
+            for record in run.records:
+                if metric in record:  # not the evaluation at 0 steps, before any training
+                    by_seed.setdefault(record.get("seed"), []).append(record)
+            for seed in by_seed.values():
+                steps = np.array([r["env_steps"] for r in seed], float)
+                curves[key].append((steps, np.array([np.mean(r[metric]) for r in seed], float)))
+        if not curves[key]:
+            raise ValueError(f"the {key[1]} runs on {key[0]} record no {metric!r}")
+    return curves
+
+
+def draw_metric(
+    ax: Any, row: str, curves: list[tuple[np.ndarray, np.ndarray]], color: str | None = None
+) -> None:
+    """A training metric's curve: the mean over seeds, shaded over their min-max."""
+    steps, mean, low, high = common.aggregate(curves)
+    label = f"{row}: {common.seeds_text(len(curves))}" + ", min-max" * (len(curves) > 1)
+    ax.plot(steps / 1e6, mean, label=label, color=color)
+    if len(curves) > 1:
+        ax.fill_between(steps / 1e6, low, high, color=color, alpha=0.2)
+
+
 def task_order(task: str):
     order = list(common.HUMANOID_TASKS)
     return (order.index(task) if task in order else len(order), task)
 
 
-def plot_runs(run_dirs: list[str], out: str, by_setting: bool = False) -> None:
+def plot_runs(
+    run_dirs: list[str], out: str, by_setting: bool = False, metric: str = "eval_return"
+) -> None:
     """One panel per task, one curve per model (or per model and setting): common.draw_curve,
     the mean over seeds, shaded over their min-max, or over its episodes' for a one-seed
-    curve."""
+    curve; for another of METRICS, draw_metric."""
+    if metric not in METRICS:
+        raise ValueError(f"unknown metric {metric!r}; choose from {', '.join(METRICS)}")
     runs = load_runs(run_dirs, by_setting)
-    curves = cell_curves(runs)
+    curves = cell_curves(runs) if metric == "eval_return" else metric_curves(runs, metric)
     plt = common.pyplot()
     tasks = sorted({task for task, _ in curves}, key=task_order)
     rows_of = {
         task: sorted(row for curve_task, row in curves if curve_task == task) for task in tasks
     }
+    # a row keeps its colour in every panel, also where some panel lacks a row
+    colors = {row: f"C{i % 10}" for i, row in enumerate(sorted({row for _, row in curves}))}
     legend_below = common.legend_room(max(len(rows) for rows in rows_of.values()))
     fig, axes = plt.subplots(
         1, len(tasks), figsize=(5 * len(tasks), 4 + legend_below), squeeze=False
@@ -91,12 +142,16 @@ def plot_runs(run_dirs: list[str], out: str, by_setting: bool = False) -> None:
     for ax, task in zip(axes[0], tasks, strict=True):
         rows = rows_of[task]
         for row in rows:
-            common.draw_curve(ax, row, curves[(task, row)], runs[(task, row)][0].records)
+            if metric == "eval_return":
+                records = runs[(task, row)][0].records
+                common.draw_curve(ax, row, curves[(task, row)], records, colors[row])
+            else:
+                draw_metric(ax, row, curves[(task, row)], colors[row])
         title = common.panel_title(task)
         if len(rows) == 1:
             title = common.panel_title(task, rows[0], len(curves[(task, rows[0])]))
         # the rpo files evaluate the mean action; Brax PPO samples unless --deterministic-eval
-        common.finish_axes(ax, title, "eval episode return (RPO: mean action)")
+        common.finish_axes(ax, title, METRICS[metric])
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
@@ -438,7 +493,7 @@ def write_video(frames: list[np.ndarray], out: Path, fps: float) -> Path:
 
 
 def plot_command(args: argparse.Namespace) -> str:
-    plot_runs(args.run_dirs, args.out, args.by_setting)
+    plot_runs(args.run_dirs, args.out, args.by_setting, args.metric)
     return f"wrote {args.out}"
 
 
@@ -503,6 +558,13 @@ def make_parser() -> argparse.ArgumentParser:
         "--by-setting",
         action="store_true",
         help="a curve per model and setting (the folder holding a run directory)",
+    )
+    plot.add_argument(
+        "--metric",
+        default="eval_return",
+        choices=METRICS,
+        help="what to draw against env steps: the eval return (default) or a training metric, "
+        "each point the mean over the chunk before that evaluation",
     )
     plot.set_defaults(run=plot_command)
     table = commands.add_parser("table", help="markdown table of last and peak eval return")

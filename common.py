@@ -1434,16 +1434,20 @@ def pyplot():
     return plt
 
 
-def draw_curve(ax: Any, model: str, curves: list, records: list[dict]) -> None:
+def draw_curve(
+    ax: Any, model: str, curves: list, records: list[dict], color: str | None = None
+) -> None:
     """One model's curve: the mean over its seeds' curves, shaded over their min-max; one
-    seed's (its records) shaded over its evaluation episodes' min-max instead."""
+    seed's (its records) shaded over its evaluation episodes' min-max instead. color: the
+    line's (matplotlib's next by default)."""
     steps, mean, low, high = aggregate(curves)
     if len(curves) == 1:  # the mean where a record has no min/max
         seen = records[: len(steps)]
         low = np.array([r.get("eval_return_min", r["eval_return_mean"]) for r in seen], float)
         high = np.array([r.get("eval_return_max", r["eval_return_mean"]) for r in seen], float)
     label = f"{model}: {seeds_text(len(curves))}, min-max over "
-    (line,) = ax.plot(steps / 1e6, mean, label=label + ("seeds" if len(curves) > 1 else "episodes"))
+    label += "seeds" if len(curves) > 1 else "episodes"
+    (line,) = ax.plot(steps / 1e6, mean, label=label, color=color)
     ax.fill_between(steps / 1e6, low, high, color=line.get_color(), alpha=0.2)
 
 

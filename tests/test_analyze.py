@@ -43,6 +43,34 @@ def test_plot_command_writes_a_png_from_two_fake_runs(tmp_path):
     np.testing.assert_allclose(high - low, 5.0)
 
 
+def test_plot_metric_draws_a_training_metric_averaged_over_actions_and_seeds(tmp_path, capsys):
+    runs = [tmp_path / "s0", tmp_path / "s1"]
+    for seed, run in enumerate(runs):  # as a trainer's: the evaluation at 0 steps has no std
+        fake_run(run, "KAN", seed, 0.0)
+        common.append_metrics(run, {"seed": seed, "env_steps": 0})
+        for step in range(1, 6):
+            stds = [0.5 + 0.1 * step + 0.2 * seed, 0.7 + 0.1 * step + 0.2 * seed]
+            common.append_metrics(run, {"seed": seed, "env_steps": step * 10**6, "std": stds})
+    curves = analyze.metric_curves(analyze.load_runs([str(run) for run in runs]), "std")
+    seeds = curves[("walk", "KAN")]
+    chex.assert_trees_all_close(seeds[1][1], 0.8 + 0.1 * np.arange(1, 6))  # seed 1's means
+    steps, mean, low, high = common.aggregate(seeds)
+    chex.assert_trees_all_close(
+        (steps, mean, high - low),
+        (1e6 * np.arange(1, 6), 0.7 + 0.1 * np.arange(1, 6), np.full(5, 0.2)),
+    )
+    out = tmp_path / "std.png"
+    code = analyze.main(["plot", "--metric", "std", *map(str, runs), "-o", str(out)])
+    assert code == 0 and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert out.stat().st_size > 10_000
+    # A run that logs no std (Brax PPO's) is an error that names it, and nothing is drawn
+    fake_run(tmp_path / "brax", "Brax-PPO", 0, 0.0)
+    capsys.readouterr()
+    code = analyze.main(["plot", "--metric", "std", str(tmp_path / "brax"), "-o", str(out) + "2"])
+    assert code == 2 and not Path(str(out) + "2").exists()
+    assert capsys.readouterr().err == "error: the Brax-PPO runs on walk record no 'std'\n"
+
+
 def test_plot_command_fails_cleanly_on_a_missing_run(tmp_path):
     result = subprocess.run(
         [
