@@ -71,6 +71,7 @@ def cell_curves(
 # What `plot --metric` can draw -> its axis label. Besides the eval return, the training
 # metrics a trainer logs with each evaluation: each the mean over the chunk before it.
 METRICS = {
+    # the rpo files evaluate the mean action; Brax PPO samples unless --deterministic-eval
     "eval_return": "eval episode return (RPO: mean action)",
     "std": "policy std (mean over actions)",
     "entropy": "policy entropy",
@@ -150,7 +151,6 @@ def plot_runs(
         title = common.panel_title(task)
         if len(rows) == 1:
             title = common.panel_title(task, rows[0], len(curves[(task, rows[0])]))
-        # the rpo files evaluate the mean action; Brax PPO samples unless --deterministic-eval
         common.finish_axes(ax, title, METRICS[metric])
     fig.tight_layout()
     fig.savefig(out, dpi=120)
