@@ -166,6 +166,19 @@ STUDIES = {
         models=TRUKAN,
         tasks=("WalkerWalk",),
     ),
+    # Why every KAN trails the MLP on WalkerWalk at tuned (372 against 136-189 in the grid), as
+    # on HumanoidWalk at tuned+squash: the MLP at tuned+squash (TruKAN-Fixed's and KAN's cells
+    # there are the std study's), and TruKAN-Fixed with LayerNorm before its hidden layers
+    # (tuned's tanh of each input saturates them) or with 3x the policy's learning rate
+    "kan-gap": Study(
+        {
+            "tuned+squash": Only("--preset tuned --squash tanh", MLP),
+            "tuned+squash+ln-hidden": "--preset tuned --squash tanh --norm layernorm-hidden",
+            "tuned+squash+policy-lr3": "--preset tuned --squash tanh --policy-lr-scale 3",
+        },
+        models=TRUKAN,
+        tasks=("WalkerWalk",),
+    ),
     # The humanoid at the paper's size on a GPU (4096 envs, 128 eval episodes, 32M steps), one
     # seed a cell, evaluated every 2M, eight evaluations in one program: on an H100 one alone
     # costs 0.84x the training of 2M steps, one of eight 0.12x (docs/performance.md)
