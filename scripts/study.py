@@ -166,10 +166,10 @@ STUDIES = {
         models=TRUKAN,
         tasks=("WalkerWalk",),
     ),
-    # Why every KAN trails the MLP on WalkerWalk at tuned (372 against 136-189 in the grid), as
-    # on HumanoidWalk at tuned+squash: the MLP at tuned+squash (TruKAN-Fixed's and KAN's cells
-    # there are the std study's), and TruKAN-Fixed with LayerNorm before its hidden layers
-    # (tuned's tanh of each input saturates them) or with 3x the policy's learning rate
+    # Whether WalkerWalk shows the humanoid's gap at tuned+squash (there the MLP leads every KAN;
+    # on WalkerWalk it does at tuned, 372 against 136-189): the MLP at tuned+squash (TruKAN-
+    # Fixed's and KAN's cells there are the std study's), and TruKAN-Fixed with LayerNorm before
+    # its hidden layers (tuned bounds each input by a tanh) or with 3x the policy's learning rate
     "kan-gap": Study(
         {
             "tuned+squash": Only("--preset tuned --squash tanh", MLP),
