@@ -59,59 +59,28 @@ def load_runs(run_dirs: list[str], by_setting: bool = False) -> dict[tuple[str, 
 
 
 def cell_curves(
-    runs: dict[tuple[str, str], list[Run]],
+    runs: dict[tuple[str, str], list[Run]], metric: str = "eval_return_mean"
 ) -> dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]]:
-    """{(task, row): [(env_steps, eval_return_mean) per run and seed]} from load_runs."""
+    """{(task, row): [(env_steps, metric) per run and seed]} from load_runs
+    (common.seed_curves)."""
     return {
-        key: [curve for run in runs_of_key for curve in common.seed_curves(run.records)]
+        key: [curve for run in runs_of_key for curve in common.seed_curves(run.records, metric)]
         for key, runs_of_key in runs.items()
     }
 
 
-# What `plot --metric` can draw -> its axis label. Besides the eval return, the training
-# metrics a trainer logs with each evaluation: each the mean over the chunk before it.
+# What `plot --metric` can draw -> (the metrics record's key, its axis label). Besides the
+# eval return, the training metrics a trainer logs with each evaluation: each the mean over the
+# chunk before it.
 METRICS = {
     # the rpo files evaluate the mean action; Brax PPO samples unless --deterministic-eval
-    "eval_return": "eval episode return (RPO: mean action)",
-    "std": "policy std (mean over actions)",
-    "entropy": "policy entropy",
-    "approx_kl": "approx-KL",
-    "clip_fraction": "clip fraction",
-    "explained_variance": "critic's explained variance",
+    "eval_return": ("eval_return_mean", "eval episode return (RPO: mean action)"),
+    "std": ("std", "policy std (mean over actions)"),
+    "entropy": ("entropy", "policy entropy"),
+    "approx_kl": ("approx_kl", "approx-KL"),
+    "clip_fraction": ("clip_fraction", "clip fraction"),
+    "explained_variance": ("explained_variance", "critic's explained variance"),
 }
-
-
-def metric_curves(
-    runs: dict[tuple[str, str], list[Run]], metric: str
-) -> dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]]:
-    """{(task, row): [(env_steps, metric) per run and seed]} of a training metric that the
-    trainer logs with each evaluation (a per-action one averaged over the actions). A row
-    whose records lack it is an error: Brax PPO's runs log no std, for one."""
-    curves = {}
-    for key, runs_of_key in runs.items():
-        curves[key] = []
-        for run in runs_of_key:
-            by_seed: dict[Any, list[dict]] = {}
-            for record in run.records:
-                if metric in record:  # not the evaluation at 0 steps, before any training
-                    by_seed.setdefault(record.get("seed"), []).append(record)
-            for seed in by_seed.values():
-                steps = np.array([r["env_steps"] for r in seed], float)
-                curves[key].append((steps, np.array([np.mean(r[metric]) for r in seed], float)))
-        if not curves[key]:
-            raise ValueError(f"the {key[1]} runs on {key[0]} record no {metric!r}")
-    return curves
-
-
-def draw_metric(
-    ax: Any, row: str, curves: list[tuple[np.ndarray, np.ndarray]], color: str | None = None
-) -> None:
-    """A training metric's curve: the mean over seeds, shaded over their min-max."""
-    steps, mean, low, high = common.aggregate(curves)
-    label = f"{row}: {common.seeds_text(len(curves))}" + ", min-max" * (len(curves) > 1)
-    ax.plot(steps / 1e6, mean, label=label, color=color)
-    if len(curves) > 1:
-        ax.fill_between(steps / 1e6, low, high, color=color, alpha=0.2)
 
 
 def task_order(task: str):
@@ -122,13 +91,18 @@ def task_order(task: str):
 def plot_runs(
     run_dirs: list[str], out: str, by_setting: bool = False, metric: str = "eval_return"
 ) -> None:
-    """One panel per task, one curve per model (or per model and setting): common.draw_curve,
-    the mean over seeds, shaded over their min-max, or over its episodes' for a one-seed
-    curve; for another of METRICS, draw_metric."""
+    """One panel per task, one curve per model (or per model and setting) of one of METRICS:
+    common.draw_curve, the mean over seeds, shaded over their min-max, or over its episodes'
+    for a one-seed eval return curve. A row whose records lack the metric is an error: Brax
+    PPO's runs log no std, for one."""
     if metric not in METRICS:
         raise ValueError(f"unknown metric {metric!r}; choose from {', '.join(METRICS)}")
+    key, ylabel = METRICS[metric]
     runs = load_runs(run_dirs, by_setting)
-    curves = cell_curves(runs) if metric == "eval_return" else metric_curves(runs, metric)
+    curves = cell_curves(runs, key)
+    for (task, row), seeds in curves.items():
+        if not seeds:
+            raise ValueError(f"the {row} runs on {task} record no {metric!r}")
     plt = common.pyplot()
     tasks = sorted({task for task, _ in curves}, key=task_order)
     rows_of = {
@@ -143,15 +117,12 @@ def plot_runs(
     for ax, task in zip(axes[0], tasks, strict=True):
         rows = rows_of[task]
         for row in rows:
-            if metric == "eval_return":
-                records = runs[(task, row)][0].records
-                common.draw_curve(ax, row, curves[(task, row)], records, colors[row])
-            else:
-                draw_metric(ax, row, curves[(task, row)], colors[row])
+            records = runs[(task, row)][0].records if metric == "eval_return" else None
+            common.draw_curve(ax, row, curves[(task, row)], records, colors[row])
         title = common.panel_title(task)
         if len(rows) == 1:
             title = common.panel_title(task, rows[0], len(curves[(task, rows[0])]))
-        common.finish_axes(ax, title, METRICS[metric])
+        common.finish_axes(ax, title, ylabel)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)

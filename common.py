@@ -1402,15 +1402,20 @@ def run_records(run_dir: str | os.PathLike) -> tuple[dict, list[dict]]:
     return config, [{"seed": config.get("seed"), **r} for r in read_metrics(run_dir)]
 
 
-def seed_curves(records: list[dict]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(env_steps, eval_return_mean) of every seed in one run's metrics records."""
+def seed_curves(
+    records: list[dict], metric: str = "eval_return_mean"
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(env_steps, metric) of every seed in one run's metrics records, over the records that
+    log it (a training metric: not the evaluation at 0 steps), a per-action metric averaged
+    over the actions."""
     by_seed: dict[Any, list[dict]] = {}
     for record in records:
-        by_seed.setdefault(record.get("seed"), []).append(record)
+        if metric in record:
+            by_seed.setdefault(record.get("seed"), []).append(record)
     return [
         (
             np.array([r["env_steps"] for r in seed], float),
-            np.array([r["eval_return_mean"] for r in seed], float),
+            np.array([np.mean(r[metric]) for r in seed], float),
         )
         for seed in by_seed.values()
     ]
@@ -1435,20 +1440,25 @@ def pyplot():
 
 
 def draw_curve(
-    ax: Any, model: str, curves: list, records: list[dict], color: str | None = None
+    ax: Any, model: str, curves: list, records: list[dict] | None, color: str | None = None
 ) -> None:
     """One model's curve: the mean over its seeds' curves, shaded over their min-max; one
-    seed's (its records) shaded over its evaluation episodes' min-max instead. color: the
-    line's (matplotlib's next by default)."""
+    seed's shaded over its evaluation episodes' min-max from its eval records instead, or not
+    shaded without them (a training metric's curve). color: the line's (matplotlib's next by
+    default)."""
     steps, mean, low, high = aggregate(curves)
-    if len(curves) == 1:  # the mean where a record has no min/max
+    spread = "seeds"
+    if len(curves) == 1:
+        spread = "episodes" if records is not None else None
+    if spread == "episodes":  # the mean where a record has no min/max
         seen = records[: len(steps)]
         low = np.array([r.get("eval_return_min", r["eval_return_mean"]) for r in seen], float)
         high = np.array([r.get("eval_return_max", r["eval_return_mean"]) for r in seen], float)
-    label = f"{model}: {seeds_text(len(curves))}, min-max over "
-    label += "seeds" if len(curves) > 1 else "episodes"
+    label = f"{model}: {seeds_text(len(curves))}"
+    label += f", min-max over {spread}" if spread else ""
     (line,) = ax.plot(steps / 1e6, mean, label=label, color=color)
-    ax.fill_between(steps / 1e6, low, high, color=line.get_color(), alpha=0.2)
+    if spread:
+        ax.fill_between(steps / 1e6, low, high, color=line.get_color(), alpha=0.2)
 
 
 LEGEND_INSIDE_MAX = 6  # curves a panel's legend can list inside it without hiding one

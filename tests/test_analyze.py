@@ -51,7 +51,7 @@ def test_plot_metric_draws_a_training_metric_averaged_over_actions_and_seeds(tmp
         for step in range(1, 6):
             stds = [0.5 + 0.1 * step + 0.2 * seed, 0.7 + 0.1 * step + 0.2 * seed]
             common.append_metrics(run, {"seed": seed, "env_steps": step * 10**6, "std": stds})
-    curves = analyze.metric_curves(analyze.load_runs([str(run) for run in runs]), "std")
+    curves = analyze.cell_curves(analyze.load_runs([str(run) for run in runs]), "std")
     seeds = curves[("walk", "KAN")]
     chex.assert_trees_all_close(seeds[1][1], 0.8 + 0.1 * np.arange(1, 6))  # seed 1's means
     steps, mean, low, high = common.aggregate(seeds)
