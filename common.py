@@ -1447,13 +1447,15 @@ def draw_curve(
     shaded without them (a training metric's curve). color: the line's (matplotlib's next by
     default)."""
     steps, mean, low, high = aggregate(curves)
-    spread = "seeds"
-    if len(curves) == 1:
-        spread = "episodes" if records is not None else None
-    if spread == "episodes":  # the mean where a record has no min/max
+    if len(curves) > 1:
+        spread = "seeds"
+    elif records is not None:  # the mean where a record has no min/max
+        spread = "episodes"
         seen = records[: len(steps)]
         low = np.array([r.get("eval_return_min", r["eval_return_mean"]) for r in seen], float)
         high = np.array([r.get("eval_return_max", r["eval_return_mean"]) for r in seen], float)
+    else:
+        spread = None
     label = f"{model}: {seeds_text(len(curves))}"
     label += f", min-max over {spread}" if spread else ""
     (line,) = ax.plot(steps / 1e6, mean, label=label, color=color)
